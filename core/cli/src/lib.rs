@@ -1,0 +1,1 @@
+//! wmrun app

@@ -1,0 +1,2 @@
+//! The `reach` env exported as a plugin library, the same plugin the `wmrun` binary links in.
+wm_abi::export_plugins!(wm_env_reach::PLUGINS);
