@@ -70,7 +70,7 @@ impl CheckReport {
         self.record(name, Outcome::Fail(why.into()))
     }
 
-    fn from_result(&mut self, name: &str, r: Result<()>) -> bool {
+    fn record_result(&mut self, name: &str, r: Result<()>) -> bool {
         match r {
             Ok(()) => {
                 self.pass(name);
@@ -427,7 +427,7 @@ pub fn check_env(
                 }
                 Ok(())
             });
-            report.from_result("render gives a frame of the declared size", r);
+            report.record_result("render gives a frame of the declared size", r);
         }
         None => report.record(
             "render gives a frame of the declared size",
@@ -439,7 +439,7 @@ pub fn check_env(
         env.close()?;
         env.close()
     });
-    report.from_result("close() twice is fine", r);
+    report.record_result("close() twice is fine", r);
     report
 }
 
@@ -526,7 +526,7 @@ pub fn check_policy(
         }
         Ok(())
     });
-    report.from_result("actions lie in the action space", r);
+    report.record_result("actions lie in the action space", r);
 
     let r = (|| {
         let a = act(&mut policy, ActMode::Deterministic)?;
@@ -545,7 +545,7 @@ pub fn check_policy(
         }
         Ok(())
     })();
-    report.from_result("deterministic mode and seeded sampling are reproducible", r);
+    report.record_result("deterministic mode and seeded sampling are reproducible", r);
 
     // learn on a small synthetic rollout of the policy's own actions.
     let r = (|| {
@@ -603,7 +603,7 @@ pub fn check_policy(
             None => Ok(()),
         }
     })();
-    report.from_result("learn() on a small rollout gives finite metrics", r);
+    report.record_result("learn() on a small rollout gives finite metrics", r);
 
     let r = (|| {
         let path = temp_path("policy");
@@ -633,7 +633,7 @@ pub fn check_policy(
         }
         Ok(())
     })();
-    report.from_result("save then load gives identical actions", r);
+    report.record_result("save then load gives identical actions", r);
     report
 }
 
@@ -687,7 +687,7 @@ pub fn check_world_model(
         let z = wm.encode(obs.view())?;
         shape_is(&z, &[b, spec.latent_dim], "latents")
     });
-    report.from_result("latents have the declared shape", r);
+    report.record_result("latents have the declared shape", r);
 
     let r = catch(|| {
         let z = wm.encode(obs.view())?;
@@ -717,7 +717,7 @@ pub fn check_world_model(
             .view()
             .expect_f32("stds")?
             .iter()
-            .any(|s| !(*s > 0.0) || !s.is_finite())
+            .any(|s| s.is_nan() || *s <= 0.0 || !s.is_finite())
         {
             return Err(Error::InvalidValue(
                 "a mixture standard deviation is not positive and finite".into(),
@@ -750,7 +750,7 @@ pub fn check_world_model(
         }
         Ok(())
     });
-    report.from_result(
+    report.record_result(
         "predictions are well formed (weights sum to 1, stds > 0)",
         r,
     );
@@ -772,7 +772,7 @@ pub fn check_world_model(
         }
         Ok(())
     });
-    report.from_result("seeded sampling is reproducible", r);
+    report.record_result("seeded sampling is reproducible", r);
 
     let r = catch(|| {
         let t = 4;
@@ -798,7 +798,7 @@ pub fn check_world_model(
             None => Ok(()),
         }
     });
-    report.from_result("train() on sequences gives finite metrics", r);
+    report.record_result("train() on sequences gives finite metrics", r);
 
     let r = catch(|| {
         let path = temp_path("wm");
@@ -829,6 +829,6 @@ pub fn check_world_model(
         }
         Ok(())
     });
-    report.from_result("save then load gives identical outputs", r);
+    report.record_result("save then load gives identical outputs", r);
     report
 }

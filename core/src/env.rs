@@ -175,7 +175,7 @@ impl<E: Env> EnvGuard<E> {
     fn check_obs(&self, obs: &TensorViewMut<'_>, when: &str) -> Result<()> {
         if obs.dtype() == DType::F32 && !obs.as_view().all_finite() {
             return Err(Error::InvalidValue(format!(
-                "env `{}` wrote a non-finite observation {when}",
+                "env `{}` wrote a non-finite observation {when} (NaN or infinite, or an element it left unwritten)",
                 self.spec.id
             )));
         }

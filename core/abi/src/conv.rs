@@ -172,10 +172,10 @@ pub fn vec_sink(buf: &mut Vec<u8>) -> WmSink {
 /// # Safety
 /// `sink` must be null or point to a valid `WmSink`.
 pub unsafe fn sink_write(sink: *const WmSink, bytes: &[u8]) {
-    if let Some(s) = unsafe { sink.as_ref() } {
-        if let Some(w) = s.write {
-            unsafe { w(s.ctx, bytes.as_ptr(), bytes.len()) };
-        }
+    if let Some(s) = unsafe { sink.as_ref() }
+        && let Some(w) = s.write
+    {
+        unsafe { w(s.ctx, bytes.as_ptr(), bytes.len()) };
     }
 }
 

@@ -1,1 +1,14 @@
-//! wmrun app
+//! # wmrun
+//!
+//! The `wmrun` application: the plugin [`registry`] (built-in plugins plus libraries loaded
+//! at run time), run [`config`]uration, the generic [`train`]ing driver, [`eval`]uation,
+//! and the command-line interface in `main.rs`. The interfaces themselves live in `wm-core`
+//! and the C ABI in `wm-abi`.
+
+#![warn(missing_docs)]
+
+pub mod config;
+pub mod curve;
+pub mod eval;
+pub mod registry;
+pub mod train;

@@ -1,1 +1,328 @@
-fn main() {}
+//! `wmrun`: train, evaluate and check world-model driving agents. See `wmrun --help`.
+
+use clap::{Args, Parser, Subcommand};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use wm_core::check::{EnvCheckOptions, check_env, check_policy, check_world_model, default_spaces};
+use wm_core::plugin::Json;
+use wm_core::{Error, PluginKind, PolicyContext, Result, WorldModelContext};
+use wmrun::config::{Overrides, RunConfig, parse_value, set_dotted};
+use wmrun::eval::{EvalOptions, eval};
+use wmrun::registry::{Entry, Registry};
+
+/// Train driving agents with world models.
+///
+/// With no subcommand, `wmrun --env E --policy P` trains (the same as `wmrun train ...`).
+#[derive(Parser, Debug)]
+#[command(name = "wmrun", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    train: TrainArgs,
+    /// Load a plugin library (repeatable). Directories in WMRUN_PLUGIN_PATH are loaded too.
+    #[arg(long = "plugin", value_name = "PATH", global = true)]
+    plugins: Vec<PathBuf>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Train an agent (the default action).
+    Train(TrainArgs),
+    /// Evaluate a trained run on fresh seeded episodes with its deterministic policy.
+    Eval(EvalArgs),
+    /// List every plugin with its kind, name, version and origin.
+    Plugins(PluginsArgs),
+    /// Run the conformance suite on a plugin (by name) or on every plugin of a library (by path).
+    Check(CheckArgs),
+}
+
+#[derive(Args, Debug, Default)]
+struct TrainArgs {
+    /// Env plugin name (overrides [env] name).
+    #[arg(long)]
+    env: Option<String>,
+    /// Policy plugin name (overrides [policy] name).
+    #[arg(long)]
+    policy: Option<String>,
+    /// World-model plugin name (overrides [world_model] name; `none` for no world model).
+    #[arg(long = "world-model")]
+    world_model: Option<String>,
+    /// TOML config file.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Override a config key, e.g. `--set run.seed=3 --set env.discrete=true` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+}
+
+#[derive(Args, Debug)]
+struct EvalArgs {
+    /// The run directory (`runs/<name>`).
+    run: PathBuf,
+    /// Episodes to evaluate.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Seed of the first episode (episode i uses seed + i).
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Record the first episode as an animated GIF.
+    #[arg(long, value_name = "FILE.gif")]
+    record: Option<PathBuf>,
+    /// Stop an episode after this many steps.
+    #[arg(long, default_value_t = 100_000)]
+    max_steps: u64,
+}
+
+#[derive(Args, Debug)]
+struct PluginsArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct CheckArgs {
+    /// A plugin name, or the path of a plugin library (all its plugins are checked).
+    target: String,
+    /// Only check plugins of this kind (env, policy, world-model).
+    #[arg(long)]
+    kind: Option<String>,
+    /// For policies and world models: check them against this env's spaces.
+    #[arg(long)]
+    env: Option<String>,
+    /// A config key of the checked plugin, `key=value` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Steps compared in the env determinism check.
+    #[arg(long, default_value_t = 200)]
+    steps: usize,
+    /// Seed of the env checks.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    let registry = || Registry::with_plugins(&cli.plugins);
+    let t = &cli.train;
+    let has_train_args = t.env.is_some()
+        || t.policy.is_some()
+        || t.world_model.is_some()
+        || t.config.is_some()
+        || !t.sets.is_empty();
+    if cli.command.is_some() && has_train_args {
+        return Err(Error::other(
+            "training options (--env, --policy, --world-model, --config, --set) go after the subcommand, e.g. `wmrun train --env reach --policy random`",
+        ));
+    }
+    match cli.command {
+        Some(Command::Train(a)) => train(&registry()?, a),
+        None => {
+            if cli.train.env.is_none() && cli.train.policy.is_none() && cli.train.config.is_none() {
+                return Err(Error::other(
+                    "nothing to do: pass --env and --policy (or --config), or a subcommand; see `wmrun --help`",
+                ));
+            }
+            train(&registry()?, cli.train)
+        }
+        Some(Command::Eval(a)) => {
+            let opts = EvalOptions {
+                episodes: a.episodes,
+                seed: a.seed,
+                record: a.record.clone(),
+                max_steps: a.max_steps,
+            };
+            let r = eval(&registry()?, &a.run, &opts)?;
+            let (mean, std) = r.mean_std();
+            println!(
+                "{}: {} episodes, return {mean:.2} +- {std:.2} (deterministic policy, seeds {}..{})",
+                a.run.display(),
+                r.returns.len(),
+                a.seed,
+                a.seed + a.episodes as u64
+            );
+            if let Some(p) = &a.record {
+                println!("recorded episode 0 to {}", p.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Plugins(a)) => {
+            let r = registry()?;
+            if a.json {
+                let list: Vec<Json> = r
+                    .entries()
+                    .iter()
+                    .map(|e| serde_json::json!({"kind": e.kind, "name": e.name, "version": e.version, "origin": e.origin.to_string(), "description": e.description}))
+                    .collect();
+                println!("{}", serde_json::to_string_pretty(&list)?);
+            } else {
+                println!(
+                    "{:<12} {:<16} {:<9} {:<10} DESCRIPTION",
+                    "KIND", "NAME", "VERSION", "ORIGIN"
+                );
+                for e in r.entries() {
+                    println!(
+                        "{:<12} {:<16} {:<9} {:<10} {}",
+                        e.kind.name(),
+                        e.name,
+                        e.version,
+                        e.origin.to_string(),
+                        e.description
+                    );
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Check(a)) => check(&cli.plugins, a),
+    }
+}
+
+fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
+    let overrides = Overrides {
+        env: a.env,
+        policy: a.policy,
+        world_model: a.world_model,
+        sets: a.sets,
+    };
+    let config = RunConfig::load(a.config.as_deref(), &overrides)?;
+    let s = wmrun::train::train(registry, config)?;
+    let ret = s
+        .mean_return
+        .map(|r| format!("{r:.3}"))
+        .unwrap_or_else(|| "n/a (no episode finished)".into());
+    println!(
+        "trained {} iterations, {} env steps, {} episodes; mean return of the last episodes {ret}",
+        s.iterations, s.env_steps, s.episodes
+    );
+    println!(
+        "run directory: {} (config.toml, metrics.jsonl, curve.svg, checkpoints/)",
+        s.dir.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn parse_kind(s: &str) -> Result<PluginKind> {
+    match s {
+        "env" => Ok(PluginKind::Env),
+        "policy" => Ok(PluginKind::Policy),
+        "world-model" | "world_model" | "wm" => Ok(PluginKind::WorldModel),
+        other => Err(Error::config(
+            "--kind",
+            format!("`{other}` is not one of env, policy, world-model"),
+        )),
+    }
+}
+
+fn looks_like_path(s: &str) -> bool {
+    s.contains('/') || s.ends_with(".so") || s.ends_with(".dylib") || Path::new(s).is_file()
+}
+
+fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
+    let mut registry = Registry::with_plugins(plugin_paths)?;
+    let mut config_table = toml::Table::new();
+    for s in &a.sets {
+        let (k, v) = s
+            .split_once('=')
+            .ok_or_else(|| Error::config(s.as_str(), "--set wants key=value"))?;
+        set_dotted(&mut config_table, k.trim(), parse_value(v.trim()))?;
+    }
+    let config: Json = serde_json::to_value(&config_table)?;
+    let kind = a.kind.as_deref().map(parse_kind).transpose()?;
+    let targets: Vec<Entry> = if looks_like_path(&a.target) {
+        let path = PathBuf::from(&a.target);
+        match registry
+            .entries()
+            .iter()
+            .find(|e| matches!(&e.origin, wmrun::registry::Origin::Path(p) if p == &path))
+        {
+            Some(_) => registry
+                .entries()
+                .iter()
+                .filter(|e| matches!(&e.origin, wmrun::registry::Origin::Path(p) if p == &path))
+                .cloned()
+                .collect(),
+            None => registry.load_library(&path)?,
+        }
+    } else {
+        registry.find_any(&a.target).into_iter().cloned().collect()
+    };
+    let targets: Vec<Entry> = targets
+        .into_iter()
+        .filter(|e| kind.is_none_or(|k| e.kind == k))
+        .collect();
+    if targets.is_empty() {
+        return Err(Error::other(format!(
+            "no plugin matches `{}`; `wmrun plugins` lists them",
+            a.target
+        )));
+    }
+    let spaces = match &a.env {
+        Some(name) => {
+            let env = registry
+                .find(PluginKind::Env, name)?
+                .make_env(&Json::Null)?;
+            let s = env.spec();
+            vec![(s.observation_space, s.action_space)]
+        }
+        None => default_spaces(),
+    };
+    let mut all_passed = true;
+    for e in &targets {
+        let origin = format!(" ({})", e.origin);
+        let reports = match e.kind {
+            PluginKind::Env => {
+                let opts = EnvCheckOptions {
+                    steps: a.steps,
+                    seed: a.seed,
+                    ..Default::default()
+                };
+                vec![check_env(&e.name, &mut || e.make_env(&config), &opts)]
+            }
+            PluginKind::Policy => spaces
+                .iter()
+                .map(|(obs, act)| {
+                    let ctx = PolicyContext {
+                        input_space: obs.clone(),
+                        action_space: act.clone(),
+                        seed: a.seed,
+                    };
+                    check_policy(&e.name, &ctx, &mut || e.make_policy(&config, &ctx))
+                })
+                .collect(),
+            PluginKind::WorldModel => spaces
+                .iter()
+                .map(|(obs, act)| {
+                    let ctx = WorldModelContext {
+                        observation_space: obs.clone(),
+                        action_space: act.clone(),
+                        seed: a.seed,
+                    };
+                    check_world_model(&e.name, &ctx, &mut || e.make_world_model(&config, &ctx))
+                })
+                .collect(),
+        };
+        for mut r in reports {
+            r.subject.push_str(&origin);
+            println!("{r}\n");
+            all_passed &= r.passed();
+        }
+    }
+    if all_passed {
+        println!("all checks passed");
+        Ok(ExitCode::SUCCESS)
+    } else {
+        println!("some checks FAILED");
+        Ok(ExitCode::from(1))
+    }
+}

@@ -14,6 +14,10 @@
 //! It exists to exercise the world-model interface end to end on cheap envs, and as a
 //! baseline a learned model must beat; pixel envs need `vae-mdnrnn`.
 
+// The least-squares code indexes several matrices with the same loop variables; index loops
+// read closer to the maths than iterator chains there.
+#![allow(clippy::needless_range_loop)]
+
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use wm_core::batch::sequences;

@@ -1,0 +1,411 @@
+//! Run configuration: a TOML file, `--env/--policy/--world-model`, and `--set key=value`
+//! overrides, validated with errors that name the offending key.
+//!
+//! ```toml
+//! [run]                # host settings, see RunSection (every key optional)
+//! seed = 1
+//! total_steps = 20000
+//!
+//! [env]                # `name` picks the plugin; every other key is the plugin's config
+//! name = "reach"
+//! discrete = true
+//!
+//! [policy]
+//! name = "random"
+//!
+//! [world_model]        # optional
+//! name = "linear"
+//! ```
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use wm_core::plugin::{Json, parse_config};
+use wm_core::{Error, Result};
+
+/// Host settings of a run (TOML section `[run]`). Every field has a default.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Run name; the run directory is `<out_dir>/<name>`. Default: `<env>-<policy>-s<seed>`.
+    pub name: Option<String>,
+    /// Parent directory of run directories. Default `runs`.
+    pub out_dir: String,
+    /// Seed of everything random in the run (env seeds, action sampling, initialisation). Default 0.
+    pub seed: u64,
+    /// Number of parallel envs. Default 4.
+    pub num_envs: usize,
+    /// Threads stepping the envs (1 = in the main thread). Default 1.
+    pub env_threads: usize,
+    /// Env steps to train for, summed over all envs. Default 20000.
+    pub total_steps: u64,
+    /// Steps per env between two learning updates. Default 128.
+    pub rollout_steps: usize,
+    /// Train the world model every this many iterations (0 = never). Default 1.
+    pub world_model_every: usize,
+    /// Save checkpoints every this many iterations (and always at the end). Default 10.
+    pub checkpoint_every: usize,
+    /// Episodes averaged in the reported mean return. Default 100.
+    pub return_window: usize,
+    /// Show a progress bar (turned off automatically when stderr is not a terminal). Default true.
+    pub progress: bool,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection {
+            name: None,
+            out_dir: "runs".into(),
+            seed: 0,
+            num_envs: 4,
+            env_threads: 1,
+            total_steps: 20_000,
+            rollout_steps: 128,
+            world_model_every: 1,
+            checkpoint_every: 10,
+            return_window: 100,
+            progress: true,
+        }
+    }
+}
+
+impl RunSection {
+    fn validate(&self) -> Result<()> {
+        let positive = [
+            ("num_envs", self.num_envs),
+            ("rollout_steps", self.rollout_steps),
+            ("env_threads", self.env_threads),
+            ("return_window", self.return_window),
+        ];
+        for (k, v) in positive {
+            if v == 0 {
+                return Err(Error::config(format!("run.{k}"), "must be at least 1"));
+            }
+        }
+        if self.total_steps == 0 {
+            return Err(Error::config("run.total_steps", "must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
+/// A plugin section: the plugin's name and its own config (every other key of the section).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PluginSection {
+    /// Plugin name.
+    pub name: String,
+    /// The plugin's config, as JSON.
+    pub config: Json,
+}
+
+/// A whole run configuration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunConfig {
+    /// Host settings.
+    pub run: RunSection,
+    /// The env.
+    pub env: PluginSection,
+    /// The policy.
+    pub policy: PluginSection,
+    /// The world model, if any.
+    pub world_model: Option<PluginSection>,
+}
+
+/// Names given on the command line, which take precedence over the file.
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    /// `--env`.
+    pub env: Option<String>,
+    /// `--policy`.
+    pub policy: Option<String>,
+    /// `--world-model` (`none` removes one set in the file).
+    pub world_model: Option<String>,
+    /// `--set key=value`, in order.
+    pub sets: Vec<String>,
+}
+
+const SECTIONS: [&str; 4] = ["run", "env", "policy", "world_model"];
+
+/// Parses a `--set` value as TOML (numbers, booleans, arrays, quoted strings); anything
+/// that is not valid TOML is taken as a plain string.
+pub fn parse_value(raw: &str) -> toml::Value {
+    match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+/// Sets a dotted key (`env.kwargs.render_mode`) in a table, creating tables on the way.
+pub fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(Error::config(
+            key,
+            "malformed key in --set (use section.key=value)",
+        ));
+    }
+    let mut t = table;
+    for (i, p) in parts[..parts.len() - 1].iter().enumerate() {
+        let entry = t
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(Default::default()));
+        t = entry.as_table_mut().ok_or_else(|| {
+            Error::config(
+                parts[..=i].join("."),
+                "is not a table, so it cannot have keys",
+            )
+        })?;
+    }
+    t.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+fn toml_to_json(v: toml::Value) -> Json {
+    serde_json::to_value(v).unwrap_or(Json::Null)
+}
+
+fn plugin_section(
+    table: &mut toml::Table,
+    key: &str,
+    name_override: Option<String>,
+) -> Result<Option<PluginSection>> {
+    let section = match table.remove(key) {
+        None => toml::Table::new(),
+        Some(toml::Value::Table(t)) => t,
+        Some(other) => {
+            return Err(Error::config(
+                key,
+                format!("must be a table, got {}", other.type_str()),
+            ));
+        }
+    };
+    let mut section = section;
+    let file_name = match section.remove("name") {
+        None => None,
+        Some(toml::Value::String(s)) => Some(s),
+        Some(other) => {
+            return Err(Error::config(
+                format!("{key}.name"),
+                format!("must be a string, got {}", other.type_str()),
+            ));
+        }
+    };
+    let Some(name) = name_override.or(file_name) else {
+        if section.is_empty() {
+            return Ok(None);
+        }
+        return Err(Error::config(
+            format!("{key}.name"),
+            "missing: say which plugin these settings are for",
+        ));
+    };
+    Ok(Some(PluginSection {
+        name,
+        config: toml_to_json(toml::Value::Table(section)),
+    }))
+}
+
+impl RunConfig {
+    /// Builds a config from TOML text (may be empty) and command-line overrides.
+    pub fn from_toml_str(text: &str, o: &Overrides) -> Result<Self> {
+        let mut table: toml::Table = toml::from_str(text)
+            .map_err(|e| Error::config("<file>", format!("not valid TOML: {e}")))?;
+        for s in &o.sets {
+            let (k, v) = s
+                .split_once('=')
+                .ok_or_else(|| Error::config(s.as_str(), "--set wants key=value"))?;
+            set_dotted(&mut table, k.trim(), parse_value(v.trim()))?;
+        }
+        if let Some(k) = table.keys().find(|k| !SECTIONS.contains(&k.as_str())) {
+            return Err(Error::config(
+                k.as_str(),
+                format!("unknown section (expected one of: {})", SECTIONS.join(", ")),
+            ));
+        }
+        let run_json = toml_to_json(
+            table
+                .remove("run")
+                .unwrap_or(toml::Value::Table(Default::default())),
+        );
+        let run: RunSection = parse_config(&run_json).map_err(|e| e.in_section("run"))?;
+        run.validate()?;
+        let env = plugin_section(&mut table, "env", o.env.clone())?.ok_or_else(|| {
+            Error::config(
+                "env.name",
+                "no env given: pass --env NAME or set [env] name",
+            )
+        })?;
+        let policy = plugin_section(&mut table, "policy", o.policy.clone())?.ok_or_else(|| {
+            Error::config(
+                "policy.name",
+                "no policy given: pass --policy NAME or set [policy] name",
+            )
+        })?;
+        let wm_override = o.world_model.clone().filter(|n| n != "none");
+        let mut world_model = plugin_section(&mut table, "world_model", wm_override)?;
+        if o.world_model.as_deref() == Some("none") {
+            world_model = None;
+        }
+        Ok(RunConfig {
+            run,
+            env,
+            policy,
+            world_model,
+        })
+    }
+
+    /// Reads a TOML file (if given) and applies the overrides.
+    pub fn load(path: Option<&Path>, o: &Overrides) -> Result<Self> {
+        let text = match path {
+            Some(p) => std::fs::read_to_string(p)
+                .map_err(|e| Error::Io(format!("cannot read config {}: {e}", p.display())))?,
+            None => String::new(),
+        };
+        Self::from_toml_str(&text, o).map_err(|e| match (path, e) {
+            (Some(p), Error::Config { key, message }) => {
+                Error::config(key, format!("{message} (in {})", p.display()))
+            }
+            (_, e) => e,
+        })
+    }
+
+    /// The run name.
+    pub fn run_name(&self) -> String {
+        self.run.name.clone().unwrap_or_else(|| {
+            format!(
+                "{}-{}-s{}",
+                self.env.name.replace([':', '/'], "_"),
+                self.policy.name,
+                self.run.seed
+            )
+        })
+    }
+
+    /// The config as TOML, every plugin section replaced by its resolved form.
+    pub fn to_toml(&self) -> Result<String> {
+        let mut root = toml::Table::new();
+        root.insert(
+            "run".into(),
+            toml::Value::try_from(&self.run).map_err(|e| Error::other(e.to_string()))?,
+        );
+        let mut put = |key: &str, s: &PluginSection| -> Result<()> {
+            let mut t = toml::Table::new();
+            t.insert("name".into(), toml::Value::String(s.name.clone()));
+            if let Json::Object(m) = strip_nulls(s.config.clone()) {
+                for (k, v) in m {
+                    t.insert(
+                        k,
+                        toml::Value::try_from(v).map_err(|e| {
+                            Error::other(format!(
+                                "config of `{}` cannot be written as TOML: {e}",
+                                s.name
+                            ))
+                        })?,
+                    );
+                }
+            }
+            root.insert(key.into(), toml::Value::Table(t));
+            Ok(())
+        };
+        put("env", &self.env)?;
+        put("policy", &self.policy)?;
+        if let Some(w) = &self.world_model {
+            put("world_model", w)?;
+        }
+        toml::to_string_pretty(&root).map_err(|e| Error::other(e.to_string()))
+    }
+}
+
+fn strip_nulls(v: Json) -> Json {
+    match v {
+        Json::Object(m) => Json::Object(
+            m.into_iter()
+                .filter(|(_, v)| !v.is_null())
+                .map(|(k, v)| (k, strip_nulls(v)))
+                .collect(),
+        ),
+        Json::Array(a) => Json::Array(a.into_iter().map(strip_nulls).collect()),
+        other => other,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(env: &str, policy: &str) -> Overrides {
+        Overrides {
+            env: Some(env.into()),
+            policy: Some(policy.into()),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn defaults_and_overrides() {
+        let mut o = names("reach", "random");
+        o.sets = vec![
+            "run.seed=7".into(),
+            "env.discrete=true".into(),
+            "env.kwargs.mode=fast".into(),
+        ];
+        let c = RunConfig::from_toml_str("[run]\nnum_envs = 2\n", &o).unwrap();
+        assert_eq!(c.run.seed, 7);
+        assert_eq!(c.run.num_envs, 2);
+        assert_eq!(c.run.rollout_steps, 128);
+        assert_eq!(
+            c.env.config,
+            serde_json::json!({"discrete": true, "kwargs": {"mode": "fast"}})
+        );
+        assert_eq!(c.run_name(), "reach-random-s7");
+    }
+
+    #[test]
+    fn unknown_keys_and_wrong_types_name_the_key() {
+        let e =
+            RunConfig::from_toml_str("[run]\nseeed = 1\n", &names("reach", "random")).unwrap_err();
+        assert!(
+            matches!(&e, Error::Config { key, .. } if key == "run.seeed"),
+            "{e}"
+        );
+        let e = RunConfig::from_toml_str("[run]\nseed = \"one\"\n", &names("reach", "random"))
+            .unwrap_err();
+        assert!(
+            matches!(&e, Error::Config { key, .. } if key == "run.seed"),
+            "{e}"
+        );
+        let e =
+            RunConfig::from_toml_str("[trainer]\nx = 1\n", &names("reach", "random")).unwrap_err();
+        assert!(
+            matches!(&e, Error::Config { key, .. } if key == "trainer"),
+            "{e}"
+        );
+        let e = RunConfig::from_toml_str("", &Overrides::default()).unwrap_err();
+        assert!(e.to_string().contains("--env"), "{e}");
+        let e = RunConfig::from_toml_str("[run]\nnum_envs = 0\n", &names("reach", "random"))
+            .unwrap_err();
+        assert!(
+            matches!(&e, Error::Config { key, .. } if key == "run.num_envs"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn toml_round_trip() {
+        let mut o = names("reach", "random");
+        o.world_model = Some("linear".into());
+        let c = RunConfig::from_toml_str("[env]\npixel_size = 16\n", &o).unwrap();
+        let text = c.to_toml().unwrap();
+        let back = RunConfig::from_toml_str(&text, &Overrides::default()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn set_values_are_typed() {
+        assert_eq!(parse_value("3"), toml::Value::Integer(3));
+        assert_eq!(parse_value("true"), toml::Value::Boolean(true));
+        assert_eq!(parse_value("hello"), toml::Value::String("hello".into()));
+        assert_eq!(parse_value("\"3\""), toml::Value::String("3".into()));
+    }
+}

@@ -1,0 +1,309 @@
+//! The plugin registry: built-in plugins (linked in) and plugins loaded from libraries
+//! (`--plugin PATH`, `WMRUN_PLUGIN_PATH`), looked up by kind and name the same way.
+
+use std::path::{Path, PathBuf};
+use wm_abi::PluginHandle;
+use wm_core::plugin::{Factory, Json};
+use wm_core::{
+    Env, Error, PluginKind, Policy, PolicyContext, Result, StaticPlugin, WorldModel,
+    WorldModelContext,
+};
+
+/// Every plugin the `wmrun` binary links in.
+pub fn builtin_plugins() -> Vec<&'static StaticPlugin> {
+    [
+        wm_env_reach::PLUGINS,
+        wm_policy_random::PLUGINS,
+        wm_linear_wm::PLUGINS,
+    ]
+    .into_iter()
+    .flatten()
+    .collect()
+}
+
+/// Where a plugin came from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Origin {
+    /// Linked into the binary.
+    BuiltIn,
+    /// Loaded from a shared library.
+    Path(PathBuf),
+}
+
+impl std::fmt::Display for Origin {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Origin::BuiltIn => f.write_str("built-in"),
+            Origin::Path(p) => write!(f, "{}", p.display()),
+        }
+    }
+}
+
+#[derive(Clone)]
+enum Source {
+    Static(&'static StaticPlugin),
+    Dynamic(PluginHandle),
+}
+
+/// One registered plugin.
+#[derive(Clone)]
+pub struct Entry {
+    /// Kind.
+    pub kind: PluginKind,
+    /// Name.
+    pub name: String,
+    /// Version.
+    pub version: String,
+    /// Description.
+    pub description: String,
+    /// Built-in or the library path.
+    pub origin: Origin,
+    source: Source,
+}
+
+impl std::fmt::Debug for Entry {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Entry")
+            .field("kind", &self.kind)
+            .field("name", &self.name)
+            .field("version", &self.version)
+            .field("origin", &self.origin)
+            .finish()
+    }
+}
+
+impl Entry {
+    /// Validates a config and fills in its defaults.
+    pub fn resolve_config(&self, config: &Json) -> Result<Json> {
+        match &self.source {
+            Source::Static(p) => (p.resolve_config)(config),
+            Source::Dynamic(h) => h.resolve_config(config),
+        }
+    }
+
+    /// Creates an env (the entry must be an env plugin).
+    pub fn make_env(&self, config: &Json) -> Result<Box<dyn Env>> {
+        match &self.source {
+            Source::Static(StaticPlugin {
+                factory: Factory::Env(f),
+                ..
+            }) => f(config),
+            Source::Dynamic(h) => h.create_env(config),
+            Source::Static(_) => Err(self.wrong_kind(PluginKind::Env)),
+        }
+    }
+
+    /// Creates a policy.
+    pub fn make_policy(&self, config: &Json, context: &PolicyContext) -> Result<Box<dyn Policy>> {
+        match &self.source {
+            Source::Static(StaticPlugin {
+                factory: Factory::Policy(f),
+                ..
+            }) => f(config, context),
+            Source::Dynamic(h) => h.create_policy(config, context),
+            Source::Static(_) => Err(self.wrong_kind(PluginKind::Policy)),
+        }
+    }
+
+    /// Creates a world model.
+    pub fn make_world_model(
+        &self,
+        config: &Json,
+        context: &WorldModelContext,
+    ) -> Result<Box<dyn WorldModel>> {
+        match &self.source {
+            Source::Static(StaticPlugin {
+                factory: Factory::WorldModel(f),
+                ..
+            }) => f(config, context),
+            Source::Dynamic(h) => h.create_world_model(config, context),
+            Source::Static(_) => Err(self.wrong_kind(PluginKind::WorldModel)),
+        }
+    }
+
+    fn wrong_kind(&self, want: PluginKind) -> Error {
+        Error::other(format!(
+            "`{}` is a {} plugin, not a {want} plugin",
+            self.name, self.kind
+        ))
+    }
+}
+
+/// All known plugins.
+#[derive(Clone, Default)]
+pub struct Registry {
+    entries: Vec<Entry>,
+}
+
+/// The environment variable naming plugin directories or files (`:`-separated).
+pub const PLUGIN_PATH_VAR: &str = "WMRUN_PLUGIN_PATH";
+
+impl Registry {
+    /// The built-in plugins only.
+    pub fn builtin() -> Self {
+        let mut r = Registry::default();
+        for p in builtin_plugins() {
+            r.entries.push(Entry {
+                kind: p.factory.kind(),
+                name: p.name.to_string(),
+                version: p.version.to_string(),
+                description: p.description.to_string(),
+                origin: Origin::BuiltIn,
+                source: Source::Static(p),
+            });
+        }
+        r
+    }
+
+    /// Built-ins, then every library in `WMRUN_PLUGIN_PATH`, then each `--plugin` path.
+    pub fn with_plugins(paths: &[PathBuf]) -> Result<Self> {
+        let mut r = Self::builtin();
+        if let Some(var) = std::env::var_os(PLUGIN_PATH_VAR) {
+            for dir in std::env::split_paths(&var).filter(|p| !p.as_os_str().is_empty()) {
+                r.load_path(&dir)
+                    .map_err(|e| Error::Load(format!("{e} (from {PLUGIN_PATH_VAR})")))?;
+            }
+        }
+        for p in paths {
+            r.load_library(p)?;
+        }
+        Ok(r)
+    }
+
+    /// Loads one library, or every `*.so` in a directory.
+    pub fn load_path(&mut self, path: &Path) -> Result<Vec<Entry>> {
+        if path.is_dir() {
+            let mut libs: Vec<PathBuf> = std::fs::read_dir(path)
+                .map_err(|e| {
+                    Error::Load(format!(
+                        "cannot read plugin directory {}: {e}",
+                        path.display()
+                    ))
+                })?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "so" || x == "dylib"))
+                .collect();
+            libs.sort();
+            let mut all = Vec::new();
+            for lib in libs {
+                all.extend(self.load_library(&lib)?);
+            }
+            Ok(all)
+        } else {
+            self.load_library(path)
+        }
+    }
+
+    /// Loads one library and registers its plugins; a name already registered for the same
+    /// kind is an error naming both origins.
+    pub fn load_library(&mut self, path: &Path) -> Result<Vec<Entry>> {
+        let handles = wm_abi::load_library(path)?;
+        let mut added = Vec::new();
+        for h in handles {
+            if let Some(prev) = self
+                .entries
+                .iter()
+                .find(|e| e.kind == h.kind && e.name == h.name)
+            {
+                return Err(Error::Load(format!(
+                    "duplicate {} plugin name `{}`: provided by {} and by {}; remove one of them or rename the plugin",
+                    h.kind,
+                    h.name,
+                    prev.origin,
+                    path.display()
+                )));
+            }
+            let e = Entry {
+                kind: h.kind,
+                name: h.name.clone(),
+                version: h.version.clone(),
+                description: h.description.clone(),
+                origin: Origin::Path(path.to_path_buf()),
+                source: Source::Dynamic(h),
+            };
+            self.entries.push(e.clone());
+            added.push(e);
+        }
+        Ok(added)
+    }
+
+    /// Every entry, built-ins first.
+    pub fn entries(&self) -> &[Entry] {
+        &self.entries
+    }
+
+    /// The plugin of `kind` called `name`, or an error listing the available names.
+    pub fn find(&self, kind: PluginKind, name: &str) -> Result<&Entry> {
+        if let Some(e) = self
+            .entries
+            .iter()
+            .find(|e| e.kind == kind && e.name == name)
+        {
+            return Ok(e);
+        }
+        let names: Vec<&str> = self
+            .entries
+            .iter()
+            .filter(|e| e.kind == kind)
+            .map(|e| e.name.as_str())
+            .collect();
+        let close: Vec<&str> = names.iter().copied().filter(|n| similar(n, name)).collect();
+        let hint = if close.is_empty() {
+            String::new()
+        } else {
+            format!(" Did you mean {}?", close.join(" or "))
+        };
+        Err(Error::other(format!(
+            "no {kind} plugin called `{name}`.{hint} Available: {}. Load more with --plugin PATH or {PLUGIN_PATH_VAR}.",
+            names.join(", ")
+        )))
+    }
+
+    /// Every entry called `name`, whatever its kind.
+    pub fn find_any(&self, name: &str) -> Vec<&Entry> {
+        self.entries.iter().filter(|e| e.name == name).collect()
+    }
+}
+
+/// True when `a` and `b` are within a small edit distance or one contains the other.
+pub fn similar(a: &str, b: &str) -> bool {
+    let (a, b) = (a.to_lowercase(), b.to_lowercase());
+    if a.contains(&b) || b.contains(&a) {
+        return true;
+    }
+    let (a, b): (Vec<char>, Vec<char>) = (a.chars().collect(), b.chars().collect());
+    let mut prev: Vec<usize> = (0..=b.len()).collect();
+    for i in 1..=a.len() {
+        let mut cur = vec![i; b.len() + 1];
+        for j in 1..=b.len() {
+            cur[j] = (prev[j] + 1)
+                .min(cur[j - 1] + 1)
+                .min(prev[j - 1] + (a[i - 1] != b[j - 1]) as usize);
+        }
+        prev = cur;
+    }
+    prev[b.len()] <= 2.max(a.len().min(b.len()) / 4)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtins_resolve_by_kind_and_name() {
+        let r = Registry::builtin();
+        assert!(r.find(PluginKind::Env, "reach").is_ok());
+        assert!(r.find(PluginKind::Policy, "random").is_ok());
+        assert!(r.find(PluginKind::WorldModel, "linear").is_ok());
+        let e = r.find(PluginKind::Env, "reech").err().unwrap().to_string();
+        assert!(e.contains("Did you mean reach"), "{e}");
+        assert!(r.find(PluginKind::Policy, "reach").is_err());
+    }
+
+    #[test]
+    fn similarity() {
+        assert!(similar("carracing", "car-racing"));
+        assert!(similar("CarRacing-v3", "CarRacing-v2"));
+        assert!(!similar("reach", "random"));
+    }
+}

@@ -1,0 +1,249 @@
+//! The `wmrun` binary end to end, as a user runs it.
+
+mod common;
+
+use common::{cdylib, wmrun};
+use std::path::Path;
+
+fn run_ok(args: &[&str]) -> String {
+    let out = wmrun().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "wmrun {args:?} failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn metrics_without_timing(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let m = v.as_object_mut().unwrap();
+            m.remove("wall_time_s");
+            m.remove("steps_per_sec");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn plugins_lists_builtins_and_loaded_libraries() {
+    let lib = cdylib("wmrun_example_custom_env");
+    let out = run_ok(&["plugins", "--plugin", lib.to_str().unwrap()]);
+    assert!(
+        out.contains("env          reach") && out.contains("built-in"),
+        "{out}"
+    );
+    assert!(
+        out.contains("mountain-car") && out.contains(lib.to_str().unwrap()),
+        "{out}"
+    );
+    let json: serde_json::Value = serde_json::from_str(&run_ok(&["plugins", "--json"])).unwrap();
+    assert!(
+        json.as_array()
+            .unwrap()
+            .iter()
+            .any(|p| p["name"] == "linear" && p["kind"] == "world_model")
+    );
+}
+
+#[test]
+fn plugin_path_variable_loads_a_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        cdylib("wmrun_example_custom_policy"),
+        dir.path().join("libhill.so"),
+    )
+    .unwrap();
+    let out = wmrun()
+        .args(["plugins"])
+        .env("WMRUN_PLUGIN_PATH", dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("hill-climb"));
+}
+
+#[test]
+fn train_then_eval_writes_a_complete_run_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().to_str().unwrap();
+    let out = run_ok(&[
+        "--env",
+        "reach",
+        "--policy",
+        "random",
+        "--world-model",
+        "linear",
+        "--set",
+        "run.total_steps=2048",
+        "--set",
+        "run.num_envs=2",
+        "--set",
+        "run.rollout_steps=64",
+        "--set",
+        &format!("run.out_dir={out_dir:?}"),
+        "--set",
+        "run.name=\"t\"",
+        "--set",
+        "env.discrete=true",
+    ]);
+    assert!(out.contains("16 iterations, 2048 env steps"), "{out}");
+    let run = dir.path().join("t");
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(
+        config.contains("discrete = true")
+            && config.contains("goal_radius = 0.1")
+            && config.contains("ridge"),
+        "resolved config with defaults:\n{config}"
+    );
+    assert_eq!(metrics_without_timing(&run).len(), 16);
+    assert!(
+        std::fs::read_to_string(run.join("curve.svg"))
+            .unwrap()
+            .starts_with("<svg")
+    );
+    for f in ["policy.ckpt", "world_model.ckpt", "trainer.json"] {
+        assert!(run.join("checkpoints").join(f).exists(), "{f}");
+    }
+    let gif = dir.path().join("episode.gif");
+    let out = run_ok(&[
+        "eval",
+        run.to_str().unwrap(),
+        "--episodes",
+        "3",
+        "--record",
+        gif.to_str().unwrap(),
+    ]);
+    assert!(out.contains("3 episodes, return"), "{out}");
+    assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+}
+
+#[test]
+fn the_same_seed_gives_the_same_run_and_another_seed_another() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = format!("run.out_dir={:?}", dir.path().to_str().unwrap());
+    let lib = cdylib("wmrun_example_custom_policy");
+    let train = |name: &str, seed: u64, threads: usize| {
+        run_ok(&[
+            "--plugin",
+            lib.to_str().unwrap(),
+            "--env",
+            "reach",
+            "--policy",
+            "hill-climb",
+            "--set",
+            "run.total_steps=3000",
+            "--set",
+            &out_dir,
+            "--set",
+            &format!("run.name={name:?}"),
+            "--set",
+            &format!("run.seed={seed}"),
+            "--set",
+            &format!("run.env_threads={threads}"),
+        ]);
+        metrics_without_timing(&dir.path().join(name))
+    };
+    let a = train("a", 5, 1);
+    assert_eq!(a, train("b", 5, 2), "same seed, also with 2 env threads");
+    assert_ne!(a, train("c", 6, 1));
+}
+
+#[test]
+fn config_errors_name_the_key_and_exit_2() {
+    let out = wmrun()
+        .args([
+            "--env",
+            "reach",
+            "--policy",
+            "random",
+            "--set",
+            "env.goal_radus=0.3",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("env.goal_radus") && err.contains("unknown field"),
+        "{err}"
+    );
+
+    let out = wmrun()
+        .args([
+            "--env",
+            "reach",
+            "--policy",
+            "random",
+            "--set",
+            "run.num_envs=\"four\"",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("run.num_envs"));
+
+    let out = wmrun()
+        .args(["--env", "reech", "--policy", "random"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("Did you mean reach"));
+
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("c.toml");
+    std::fs::write(
+        &cfg,
+        "[env]\nname = \"reach\"\n[policy]\nname = \"random\"\n[optimizer]\nlr = 1\n",
+    )
+    .unwrap();
+    let out = wmrun()
+        .args(["--config", cfg.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("`optimizer`") && err.contains("c.toml"),
+        "{err}"
+    );
+}
+
+#[test]
+fn check_exits_nonzero_on_a_broken_plugin_and_zero_on_a_good_one() {
+    let broken = cdylib("wm_broken_plugins");
+    let out = wmrun()
+        .args([
+            "check",
+            "broken-nan-reward",
+            "--plugin",
+            broken.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("FAIL") && text.contains("reward NaN"),
+        "{text}"
+    );
+
+    let good = cdylib("wmrun_example_custom_env");
+    let out = run_ok(&["check", good.to_str().unwrap()]);
+    assert!(out.contains("all checks passed"), "{out}");
+    let out = run_ok(&["check", "random", "--env", "reach"]);
+    assert!(out.contains("all checks passed"), "{out}");
+}
+
+#[test]
+fn a_missing_plugin_file_is_a_clear_error() {
+    let out = wmrun()
+        .args(["plugins", "--plugin", "/nonexistent/libx.so"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no such file"));
+}

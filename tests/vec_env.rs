@@ -1,0 +1,94 @@
+//! The vector env's SAME_STEP autoreset contract and its thread-independence, on `reach`.
+
+use wm_core::plugin::Json;
+use wm_core::{EnvExt, PluginKind, Tensor, VecEnv};
+use wmrun::registry::Registry;
+
+fn reach_envs(n: usize, cfg: Json) -> Vec<Box<dyn wm_core::Env>> {
+    let r = Registry::builtin();
+    let e = r.find(PluginKind::Env, "reach").unwrap();
+    (0..n).map(|_| e.make_env(&cfg).unwrap()).collect()
+}
+
+#[test]
+fn same_step_autoreset_keeps_the_final_observation() {
+    let cfg = serde_json::json!({"max_steps": 5});
+    let mut v = VecEnv::new(reach_envs(2, cfg.clone()), 1).unwrap();
+    v.reset(Some(3)).unwrap();
+    // A single env driven with the same actions shows what the final observation must be.
+    let mut single = reach_envs(1, cfg).remove(0);
+    single.reset_owned(Some(3)).unwrap();
+    let actions = Tensor::from_f32(&[2, 2], vec![0.0; 4]).unwrap();
+    let mut last = None;
+    for step in 1..=5 {
+        let s = v.step(actions.view()).unwrap();
+        let (obs, t) = single.step_owned(&Tensor::vector(vec![0.0, 0.0])).unwrap();
+        last = Some(obs);
+        assert_eq!(s.truncated[0], step == 5);
+        assert_eq!(t.truncated, step == 5);
+    }
+    let fin = v.final_observations().view().row(0).unwrap().to_tensor();
+    assert!(
+        fin.bitwise_eq(last.as_ref().unwrap()),
+        "final observation of the finished episode"
+    );
+    let now = v.observations().view().row(0).unwrap().to_tensor();
+    assert!(
+        !now.bitwise_eq(&fin),
+        "the returned observation is already the next episode's first"
+    );
+    let eps = v.drain_episodes();
+    assert_eq!(eps.len(), 2);
+    assert!(eps.iter().all(|e| e.length == 5 && !e.terminated));
+    assert!(v.drain_episodes().is_empty());
+}
+
+#[test]
+fn threads_do_not_change_results() {
+    let run = |threads: usize| {
+        let mut v = VecEnv::new(
+            reach_envs(
+                4,
+                serde_json::json!({"observation": "pixels", "pixel_size": 12, "max_steps": 7}),
+            ),
+            threads,
+        )
+        .unwrap();
+        v.reset(Some(9)).unwrap();
+        let mut obs = Vec::new();
+        let mut rewards = Vec::new();
+        for k in 0..30 {
+            let a = Tensor::from_f32(
+                &[4, 2],
+                (0..8).map(|i| (((i + k) % 5) as f32 - 2.0) / 2.0).collect(),
+            )
+            .unwrap();
+            let s = v.step(a.view()).unwrap();
+            rewards.extend(s.rewards);
+            obs.push(v.observations().clone());
+        }
+        (obs, rewards, v.drain_episodes())
+    };
+    let (o1, r1, e1) = run(1);
+    let (o2, r2, e2) = run(3);
+    assert_eq!(
+        r1.iter().map(|r| r.to_bits()).collect::<Vec<_>>(),
+        r2.iter().map(|r| r.to_bits()).collect::<Vec<_>>()
+    );
+    assert!(o1.iter().zip(&o2).all(|(a, b)| a.bitwise_eq(b)));
+    assert_eq!(e1, e2);
+}
+
+#[test]
+fn wrong_action_batch_is_an_error() {
+    let mut v = VecEnv::new(reach_envs(2, Json::Null), 1).unwrap();
+    v.reset(Some(0)).unwrap();
+    let e = v
+        .step(Tensor::from_f32(&[3, 2], vec![0.0; 6]).unwrap().view())
+        .unwrap_err();
+    assert!(e.to_string().contains("leading axis must be 2"), "{e}");
+    let e = v
+        .step(Tensor::from_i64(&[2], vec![0, 1]).unwrap().view())
+        .unwrap_err();
+    assert!(e.to_string().contains("wants f32 [2]"), "{e}");
+}
