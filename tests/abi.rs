@@ -17,27 +17,15 @@ fn header_layout_matches_rust() {
         ("wmrun_tensor.data", offset_of!(WmTensor, data)),
         ("wmrun_tensor.numel", offset_of!(WmTensor, numel)),
         ("wmrun_named_tensor size", size_of::<WmNamedTensor>()),
-        (
-            "wmrun_named_tensor.tensor",
-            offset_of!(WmNamedTensor, tensor),
-        ),
+        ("wmrun_named_tensor.tensor", offset_of!(WmNamedTensor, tensor)),
         ("wmrun_tensor_sink size", size_of::<WmTensorSink>()),
         ("wmrun_step_result size", size_of::<WmStepResult>()),
-        (
-            "wmrun_step_result.truncated",
-            offset_of!(WmStepResult, truncated),
-        ),
+        ("wmrun_step_result.truncated", offset_of!(WmStepResult, truncated)),
         ("wmrun_env_vtable size", size_of::<WmEnvVTable>()),
         ("wmrun_env_vtable.destroy", offset_of!(WmEnvVTable, destroy)),
         ("wmrun_policy_vtable size", size_of::<WmPolicyVTable>()),
-        (
-            "wmrun_policy_vtable.destroy",
-            offset_of!(WmPolicyVTable, destroy),
-        ),
-        (
-            "wmrun_world_model_vtable size",
-            size_of::<WmWorldModelVTable>(),
-        ),
+        ("wmrun_policy_vtable.destroy", offset_of!(WmPolicyVTable, destroy)),
+        ("wmrun_world_model_vtable size", size_of::<WmWorldModelVTable>()),
         (
             "wmrun_world_model_vtable.destroy",
             offset_of!(WmWorldModelVTable, destroy),
@@ -48,10 +36,7 @@ fn header_layout_matches_rust() {
         ("wmrun_plugin_desc.ctx", offset_of!(WmPluginDesc, ctx)),
         ("wmrun_plugin_desc.vtable", offset_of!(WmPluginDesc, vtable)),
         ("wmrun_library size", size_of::<WmLibrary>()),
-        (
-            "wmrun_library.num_plugins",
-            offset_of!(WmLibrary, num_plugins),
-        ),
+        ("wmrun_library.num_plugins", offset_of!(WmLibrary, num_plugins)),
         (
             "wmrun_library.plugin_desc_size",
             offset_of!(WmLibrary, plugin_desc_size),
@@ -60,18 +45,10 @@ fn header_layout_matches_rust() {
     ];
     let c: std::collections::HashMap<String, usize> = out
         .lines()
-        .filter_map(|l| {
-            l.rsplit_once(' ')
-                .map(|(k, v)| (k.to_string(), v.parse().unwrap()))
-        })
+        .filter_map(|l| l.rsplit_once(' ').map(|(k, v)| (k.to_string(), v.parse().unwrap())))
         .collect();
     for (k, v) in rust {
-        assert_eq!(
-            c.get(k),
-            Some(&v),
-            "{k}: C says {:?}, Rust says {v}",
-            c.get(k)
-        );
+        assert_eq!(c.get(k), Some(&v), "{k}: C says {:?}, Rust says {v}", c.get(k));
     }
     assert_eq!(c.len(), rust.len());
     assert_eq!(

@@ -17,11 +17,7 @@ fn broken() -> Registry {
 
 fn report_of(r: &Registry, name: &str) -> wm_core::check::CheckReport {
     let e = r.find(PluginKind::Env, name).unwrap();
-    check_env(
-        name,
-        &mut || e.make_env(&Json::Null),
-        &EnvCheckOptions::default(),
-    )
+    check_env(name, &mut || e.make_env(&Json::Null), &EnvCheckOptions::default())
 }
 
 #[test]
@@ -37,10 +33,7 @@ fn a_panicking_step_is_caught_and_poisons_the_instance() {
     let f = report
         .failure("200 steps from reset(seed=0)")
         .unwrap_or_else(|| panic!("{report}"));
-    assert!(
-        f.contains("plugin panicked: walker exploded at step 3"),
-        "{f}"
-    );
+    assert!(f.contains("plugin panicked: walker exploded at step 3"), "{f}");
 
     let mut env = r
         .find(PluginKind::Env, "broken-panic-step")
@@ -52,14 +45,8 @@ fn a_panicking_step_is_caught_and_poisons_the_instance() {
     env.step_owned(&a).unwrap();
     env.step_owned(&a).unwrap();
     let e = env.step_owned(&a).unwrap_err();
-    assert!(
-        matches!(&e, Error::Panic(m) if m.contains("exploded")),
-        "{e}"
-    );
-    assert!(matches!(
-        env.step_owned(&a).unwrap_err(),
-        Error::Poisoned(_)
-    ));
+    assert!(matches!(&e, Error::Panic(m) if m.contains("exploded")), "{e}");
+    assert!(matches!(env.step_owned(&a).unwrap_err(), Error::Poisoned(_)));
     assert!(
         matches!(env.reset_owned(Some(0)).unwrap_err(), Error::Poisoned(_)),
         "only destroy is allowed"
@@ -105,10 +92,7 @@ fn a_wrong_observation_shape_is_an_error_not_a_crash() {
     let f = report
         .failure("200 steps from reset(seed=0)")
         .unwrap_or_else(|| panic!("{report}"));
-    assert!(
-        f.contains("wrote 3 f32 values into a buffer of shape [2]"),
-        "{f}"
-    );
+    assert!(f.contains("wrote 3 f32 values into a buffer of shape [2]"), "{f}");
 }
 
 #[test]
@@ -116,10 +100,7 @@ fn an_env_relying_on_its_old_buffer_fails_determinism() {
     // The checker hands it buffers full of noise: the elements it leaves unwritten show up as
     // non-finite values (NaN bit patterns) or as a difference between two identical runs.
     let report = report_of(&broken(), "broken-stale-buffer");
-    let failures: Vec<String> = report
-        .failures()
-        .map(|f| format!("{:?}", f.outcome))
-        .collect();
+    let failures: Vec<String> = report.failures().map(|f| format!("{:?}", f.outcome)).collect();
     assert!(
         failures
             .iter()
@@ -147,17 +128,9 @@ fn a_rejected_config_names_the_key() {
         "{err}"
     );
     let err = e.make_env(&serde_json::json!({"sise": 3})).err().unwrap();
-    assert!(
-        matches!(&err, Error::Config { key, .. } if key == "sise"),
-        "{err}"
-    );
-    let err = e
-        .resolve_config(&serde_json::json!({"size": "big"}))
-        .unwrap_err();
-    assert!(
-        matches!(&err, Error::Config { key, .. } if key == "size"),
-        "{err}"
-    );
+    assert!(matches!(&err, Error::Config { key, .. } if key == "sise"), "{err}");
+    let err = e.resolve_config(&serde_json::json!({"size": "big"})).unwrap_err();
+    assert!(matches!(&err, Error::Config { key, .. } if key == "size"), "{err}");
     assert!(e.make_env(&serde_json::json!({"size": 3})).is_ok());
 }
 
@@ -166,10 +139,7 @@ fn loader_errors_say_what_is_wrong() {
     let dir = tempfile::tempdir().unwrap();
     let mut r = Registry::builtin();
 
-    let e = r
-        .load_library(&dir.path().join("missing.so"))
-        .unwrap_err()
-        .to_string();
+    let e = r.load_library(&dir.path().join("missing.so")).unwrap_err().to_string();
     assert!(e.contains("no such file"), "{e}");
 
     let text = dir.path().join("libtext.so");
@@ -187,10 +157,7 @@ fn loader_errors_say_what_is_wrong() {
         .load_library(&compile_c_plugin("tests/c/wrong_abi.c", dir.path()))
         .unwrap_err()
         .to_string();
-    assert!(
-        e.contains("ABI version 99") && e.contains("speaks version 1"),
-        "{e}"
-    );
+    assert!(e.contains("ABI version 99") && e.contains("speaks version 1"), "{e}");
 
     let added = r
         .load_library(&compile_c_plugin("tests/c/null_table.c", dir.path()))
@@ -198,20 +165,14 @@ fn loader_errors_say_what_is_wrong() {
     let e = added[0].make_env(&Json::Null).err().unwrap().to_string();
     assert!(e.contains("has no `spec` function"), "{e}");
 
-    let e = r
-        .load_library(&cdylib("wm_env_reach_cdylib"))
-        .unwrap_err()
-        .to_string();
+    let e = r.load_library(&cdylib("wm_env_reach_cdylib")).unwrap_err().to_string();
     assert!(
         e.contains("duplicate env plugin name `reach`") && e.contains("built-in"),
         "{e}"
     );
 
     // After all of that the registry still works.
-    let env = r
-        .find(PluginKind::Env, "reach")
-        .unwrap()
-        .make_env(&Json::Null);
+    let env = r.find(PluginKind::Env, "reach").unwrap().make_env(&Json::Null);
     assert!(env.is_ok());
 }
 

@@ -34,10 +34,7 @@ fn metrics_without_timing(dir: &Path) -> Vec<serde_json::Value> {
 fn plugins_lists_builtins_and_loaded_libraries() {
     let lib = cdylib("wmrun_example_custom_env");
     let out = run_ok(&["plugins", "--plugin", lib.to_str().unwrap()]);
-    assert!(
-        out.contains("env          reach") && out.contains("built-in"),
-        "{out}"
-    );
+    assert!(out.contains("env          reach") && out.contains("built-in"), "{out}");
     assert!(
         out.contains("mountain-car") && out.contains(lib.to_str().unwrap()),
         "{out}"
@@ -54,11 +51,7 @@ fn plugins_lists_builtins_and_loaded_libraries() {
 #[test]
 fn plugin_path_variable_loads_a_directory() {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::copy(
-        cdylib("wmrun_example_custom_policy"),
-        dir.path().join("libhill.so"),
-    )
-    .unwrap();
+    std::fs::copy(cdylib("wmrun_example_custom_policy"), dir.path().join("libhill.so")).unwrap();
     let out = wmrun()
         .args(["plugins"])
         .env("WMRUN_PLUGIN_PATH", dir.path())
@@ -96,9 +89,7 @@ fn train_then_eval_writes_a_complete_run_directory() {
     let run = dir.path().join("t");
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(
-        config.contains("discrete = true")
-            && config.contains("goal_radius = 0.1")
-            && config.contains("ridge"),
+        config.contains("discrete = true") && config.contains("goal_radius = 0.1") && config.contains("ridge"),
         "resolved config with defaults:\n{config}"
     );
     assert_eq!(metrics_without_timing(&run).len(), 16);
@@ -157,41 +148,21 @@ fn the_same_seed_gives_the_same_run_and_another_seed_another() {
 #[test]
 fn config_errors_name_the_key_and_exit_2() {
     let out = wmrun()
-        .args([
-            "--env",
-            "reach",
-            "--policy",
-            "random",
-            "--set",
-            "env.goal_radus=0.3",
-        ])
+        .args(["--env", "reach", "--policy", "random", "--set", "env.goal_radus=0.3"])
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("env.goal_radus") && err.contains("unknown field"),
-        "{err}"
-    );
+    assert!(err.contains("env.goal_radus") && err.contains("unknown field"), "{err}");
 
     let out = wmrun()
-        .args([
-            "--env",
-            "reach",
-            "--policy",
-            "random",
-            "--set",
-            "run.num_envs=\"four\"",
-        ])
+        .args(["--env", "reach", "--policy", "random", "--set", "run.num_envs=\"four\""])
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("run.num_envs"));
 
-    let out = wmrun()
-        .args(["--env", "reech", "--policy", "random"])
-        .output()
-        .unwrap();
+    let out = wmrun().args(["--env", "reech", "--policy", "random"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("Did you mean reach"));
 
     let dir = tempfile::tempdir().unwrap();
@@ -201,35 +172,21 @@ fn config_errors_name_the_key_and_exit_2() {
         "[env]\nname = \"reach\"\n[policy]\nname = \"random\"\n[optimizer]\nlr = 1\n",
     )
     .unwrap();
-    let out = wmrun()
-        .args(["--config", cfg.to_str().unwrap()])
-        .output()
-        .unwrap();
+    let out = wmrun().args(["--config", cfg.to_str().unwrap()]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("`optimizer`") && err.contains("c.toml"),
-        "{err}"
-    );
+    assert!(err.contains("`optimizer`") && err.contains("c.toml"), "{err}");
 }
 
 #[test]
 fn check_exits_nonzero_on_a_broken_plugin_and_zero_on_a_good_one() {
     let broken = cdylib("wm_broken_plugins");
     let out = wmrun()
-        .args([
-            "check",
-            "broken-nan-reward",
-            "--plugin",
-            broken.to_str().unwrap(),
-        ])
+        .args(["check", "broken-nan-reward", "--plugin", broken.to_str().unwrap()])
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(1));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        text.contains("FAIL") && text.contains("reward NaN"),
-        "{text}"
-    );
+    assert!(text.contains("FAIL") && text.contains("reward NaN"), "{text}");
 
     let good = cdylib("wmrun_example_custom_env");
     let out = run_ok(&["check", good.to_str().unwrap()]);

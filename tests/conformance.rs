@@ -25,9 +25,7 @@ fn check_entry(e: &Entry, spaces: &[(wm_core::Space, wm_core::Space)]) -> Vec<St
                     action_space: a.clone(),
                     seed: 3,
                 };
-                reports.push(check_policy(&e.name, &ctx, &mut || {
-                    e.make_policy(&Json::Null, &ctx)
-                }));
+                reports.push(check_policy(&e.name, &ctx, &mut || e.make_policy(&Json::Null, &ctx)));
             }
         }
         PluginKind::WorldModel => {
@@ -66,11 +64,7 @@ fn every_builtin_plugin_passes_statically() {
 #[test]
 fn every_builtin_plugin_passes_from_its_cdylib() {
     let mut r = Registry::default();
-    for lib in [
-        "wm_env_reach_cdylib",
-        "wm_policy_random_cdylib",
-        "wm_linear_wm_cdylib",
-    ] {
+    for lib in ["wm_env_reach_cdylib", "wm_policy_random_cdylib", "wm_linear_wm_cdylib"] {
         r.load_library(&cdylib(lib)).unwrap();
     }
     let builtin_names: Vec<(PluginKind, String)> = Registry::builtin()
@@ -78,11 +72,7 @@ fn every_builtin_plugin_passes_from_its_cdylib() {
         .iter()
         .map(|e| (e.kind, e.name.clone()))
         .collect();
-    let loaded: Vec<(PluginKind, String)> = r
-        .entries()
-        .iter()
-        .map(|e| (e.kind, e.name.clone()))
-        .collect();
+    let loaded: Vec<(PluginKind, String)> = r.entries().iter().map(|e| (e.kind, e.name.clone())).collect();
     assert_eq!(
         loaded, builtin_names,
         "the cdylibs provide the same plugins under the same names"
@@ -98,20 +88,14 @@ fn every_builtin_plugin_passes_from_its_cdylib() {
 #[test]
 fn static_and_dynamic_reach_give_bit_identical_episodes() {
     let mut dynamic = Registry::default();
-    dynamic
-        .load_library(&cdylib("wm_env_reach_cdylib"))
-        .unwrap();
+    dynamic.load_library(&cdylib("wm_env_reach_cdylib")).unwrap();
     let cfg = serde_json::json!({"observation": "pixels", "pixel_size": 16});
     let mut a = Registry::builtin()
         .find(PluginKind::Env, "reach")
         .unwrap()
         .make_env(&cfg)
         .unwrap();
-    let mut b = dynamic
-        .find(PluginKind::Env, "reach")
-        .unwrap()
-        .make_env(&cfg)
-        .unwrap();
+    let mut b = dynamic.find(PluginKind::Env, "reach").unwrap().make_env(&cfg).unwrap();
     let (oa, _) = a.reset_owned(Some(11)).unwrap();
     let (ob, _) = b.reset_owned(Some(11)).unwrap();
     assert!(oa.bitwise_eq(&ob));
@@ -138,14 +122,9 @@ fn the_c_plugin_passes() {
     let failures = check_entry(&added[0], &[]);
     assert!(failures.is_empty(), "{}", failures.join("\n"));
     // Its config goes through the C resolver.
-    let resolved = added[0]
-        .resolve_config(&serde_json::json!({"length": 12}))
-        .unwrap();
+    let resolved = added[0].resolve_config(&serde_json::json!({"length": 12})).unwrap();
     assert_eq!(resolved, serde_json::json!({"length": 12, "max_steps": 50}));
-    let e = added[0]
-        .make_env(&serde_json::json!({"length": 1}))
-        .err()
-        .unwrap();
+    let e = added[0].make_env(&serde_json::json!({"length": 1})).err().unwrap();
     assert!(
         matches!(&e, wm_core::Error::Config { key, .. } if key == "length"),
         "{e}"
@@ -156,14 +135,9 @@ fn the_c_plugin_passes() {
 fn the_example_user_plugins_pass() {
     let mut r = Registry::builtin();
     r.load_library(&cdylib("wmrun_example_custom_env")).unwrap();
-    r.load_library(&cdylib("wmrun_example_custom_policy"))
-        .unwrap();
+    r.load_library(&cdylib("wmrun_example_custom_policy")).unwrap();
     let env = r.find(PluginKind::Env, "mountain-car").unwrap();
-    assert!(
-        check_entry(env, &[]).is_empty(),
-        "{:?}",
-        check_entry(env, &[])
-    );
+    assert!(check_entry(env, &[]).is_empty(), "{:?}", check_entry(env, &[]));
     let spec = env.make_env(&Json::Null).unwrap().spec();
     let mut spaces = default_spaces();
     spaces.push((spec.observation_space, spec.action_space));

@@ -58,11 +58,7 @@ fn threads_do_not_change_results() {
         let mut obs = Vec::new();
         let mut rewards = Vec::new();
         for k in 0..30 {
-            let a = Tensor::from_f32(
-                &[4, 2],
-                (0..8).map(|i| (((i + k) % 5) as f32 - 2.0) / 2.0).collect(),
-            )
-            .unwrap();
+            let a = Tensor::from_f32(&[4, 2], (0..8).map(|i| (((i + k) % 5) as f32 - 2.0) / 2.0).collect()).unwrap();
             let s = v.step(a.view()).unwrap();
             rewards.extend(s.rewards);
             obs.push(v.observations().clone());
@@ -87,8 +83,6 @@ fn wrong_action_batch_is_an_error() {
         .step(Tensor::from_f32(&[3, 2], vec![0.0; 6]).unwrap().view())
         .unwrap_err();
     assert!(e.to_string().contains("leading axis must be 2"), "{e}");
-    let e = v
-        .step(Tensor::from_i64(&[2], vec![0, 1]).unwrap().view())
-        .unwrap_err();
+    let e = v.step(Tensor::from_i64(&[2], vec![0, 1]).unwrap().view()).unwrap_err();
     assert!(e.to_string().contains("wants f32 [2]"), "{e}");
 }

@@ -90,9 +90,7 @@ impl CheckReport {
 
     /// The failed checks.
     pub fn failures(&self) -> impl Iterator<Item = &CheckResult> {
-        self.results
-            .iter()
-            .filter(|r| matches!(r.outcome, Outcome::Fail(_)))
+        self.results.iter().filter(|r| matches!(r.outcome, Outcome::Fail(_)))
     }
 
     /// The failure message of check `name`, if it failed.
@@ -176,12 +174,7 @@ struct Recording {
 
 /// Runs `steps` steps from `reset(seed)` with the given actions, resetting (without a seed)
 /// after each episode end; every call gets a buffer freshly filled with noise.
-fn record(
-    env: &mut EnvGuard<Box<dyn Env>>,
-    seed: u64,
-    actions: &[Tensor],
-    noise_seed: u64,
-) -> Result<Recording> {
+fn record(env: &mut EnvGuard<Box<dyn Env>>, seed: u64, actions: &[Tensor], noise_seed: u64) -> Result<Recording> {
     let spec = env.spec_ref().clone();
     let mut noise = ChaCha8Rng::seed_from_u64(noise_seed);
     let fresh = |noise: &mut ChaCha8Rng| {
@@ -220,10 +213,7 @@ fn compare(a: &Recording, b: &Recording) -> Option<String> {
     }
     for (i, (x, y)) in a.flags.iter().zip(&b.flags).enumerate() {
         if x != y {
-            return Some(format!(
-                "(terminated, truncated) of step {}: {x:?} vs {y:?}",
-                i + 1
-            ));
+            return Some(format!("(terminated, truncated) of step {}: {x:?} vs {y:?}", i + 1));
         }
     }
     for (i, (x, y)) in a.obs.iter().zip(&b.obs).enumerate() {
@@ -235,11 +225,7 @@ fn compare(a: &Recording, b: &Recording) -> Option<String> {
 }
 
 /// Runs every env check. `make` builds a fresh instance (called several times).
-pub fn check_env(
-    name: &str,
-    make: &mut dyn FnMut() -> Result<Box<dyn Env>>,
-    opts: &EnvCheckOptions,
-) -> CheckReport {
+pub fn check_env(name: &str, make: &mut dyn FnMut() -> Result<Box<dyn Env>>, opts: &EnvCheckOptions) -> CheckReport {
     let mut report = CheckReport::new(format!("env `{name}`"));
     let mut build = |report: &mut CheckReport, what: &str| -> Option<EnvGuard<Box<dyn Env>>> {
         match catch(&mut *make).and_then(|e| catch(|| EnvGuard::new(e))) {
@@ -275,15 +261,10 @@ pub fn check_env(
 
     // The compared rollouts.
     let mut arng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
-    let actions: Vec<Tensor> = (0..opts.steps)
-        .map(|_| spec.action_space.sample(&mut arng))
-        .collect();
+    let actions: Vec<Tensor> = (0..opts.steps).map(|_| spec.action_space.sample(&mut arng)).collect();
     let first = match record(&mut env, opts.seed, &actions, 1) {
         Ok(r) => {
-            report.pass(&format!(
-                "{} steps from reset(seed={})",
-                opts.steps, opts.seed
-            ));
+            report.pass(&format!("{} steps from reset(seed={})", opts.steps, opts.seed));
             r
         }
         Err(e) => {
@@ -307,10 +288,7 @@ pub fn check_env(
     }
     match first.rewards.iter().position(|r| !r.is_finite()) {
         None => report.pass("rewards are finite"),
-        Some(i) => report.fail(
-            "rewards are finite",
-            format!("step {}: {}", i + 1, first.rewards[i]),
-        ),
+        Some(i) => report.fail("rewards are finite", format!("step {}: {}", i + 1, first.rewards[i])),
     }
     match spec.max_episode_steps {
         Some(max) => match first.episode_lengths.iter().find(|&&l| l > max) {
@@ -367,11 +345,7 @@ pub fn check_env(
             Some(_) => report.pass(differ),
             None => report.fail(
                 differ,
-                format!(
-                    "seeds {} and {} gave identical episodes",
-                    opts.seed,
-                    opts.seed + 1
-                ),
+                format!("seeds {} and {} gave identical episodes", opts.seed, opts.seed + 1),
             ),
         },
         Err(e) => report.fail(differ, e.to_string()),
@@ -388,12 +362,8 @@ pub fn check_env(
                 let a = spec.action_space.sample(&mut rng);
                 return match env.step(a.view(), buf.view_mut()) {
                     Err(Error::NeedsReset(_)) => Ok(true),
-                    Err(e) => Err(Error::other(format!(
-                        "expected a needs-reset error, got: {e}"
-                    ))),
-                    Ok(_) => Err(Error::other(
-                        "expected a needs-reset error, got a transition",
-                    )),
+                    Err(e) => Err(Error::other(format!("expected a needs-reset error, got: {e}"))),
+                    Ok(_) => Err(Error::other("expected a needs-reset error, got a transition")),
                 };
             }
         }
@@ -450,10 +420,7 @@ pub fn default_spaces() -> Vec<(Space, Space)> {
             Space::uniform_box(&[6], DType::F32, -1.0, 1.0),
             Space::uniform_box(&[2], DType::F32, -1.0, 1.0),
         ),
-        (
-            Space::uniform_box(&[6], DType::F32, -1.0, 1.0),
-            Space::discrete(5),
-        ),
+        (Space::uniform_box(&[6], DType::F32, -1.0, 1.0), Space::discrete(5)),
     ]
 }
 
@@ -485,9 +452,7 @@ pub fn check_policy(
     };
     let b = 5;
     let mut rng = ChaCha8Rng::seed_from_u64(context.seed);
-    let rows: Vec<Tensor> = (0..b)
-        .map(|_| context.input_space.sample(&mut rng))
-        .collect();
+    let rows: Vec<Tensor> = (0..b).map(|_| context.input_space.sample(&mut rng)).collect();
     let views: Vec<_> = rows.iter().map(|t| t.view()).collect();
     let inputs = Tensor::stack(&views).expect("equal rows");
 
@@ -502,10 +467,7 @@ pub fn check_policy(
             )));
         }
         for i in 0..b {
-            if let Some(w) = context
-                .action_space
-                .why_not_contains(out.actions.view().row(i)?)
-            {
+            if let Some(w) = context.action_space.why_not_contains(out.actions.view().row(i)?) {
                 return Err(Error::Shape(format!("action {i}: {w}")));
             }
         }
@@ -516,12 +478,7 @@ pub fn check_policy(
                 out.values.len()
             )));
         }
-        if !out
-            .log_probs
-            .iter()
-            .chain(&out.values)
-            .all(|x| x.is_finite())
-        {
+        if !out.log_probs.iter().chain(&out.values).all(|x| x.is_finite()) {
             return Err(Error::InvalidValue("non-finite log-prob or value".into()));
         }
         Ok(())
@@ -532,16 +489,12 @@ pub fn check_policy(
         let a = act(&mut policy, ActMode::Deterministic)?;
         let b2 = act(&mut policy, ActMode::Deterministic)?;
         if let Some(d) = a.actions.view().first_difference(b2.actions.view()) {
-            return Err(Error::other(format!(
-                "two deterministic calls differ at {d}"
-            )));
+            return Err(Error::other(format!("two deterministic calls differ at {d}")));
         }
         let s1 = act(&mut policy, ActMode::Stochastic { seed: 42 })?;
         let s2 = act(&mut policy, ActMode::Stochastic { seed: 42 })?;
         if let Some(d) = s1.actions.view().first_difference(s2.actions.view()) {
-            return Err(Error::other(format!(
-                "two stochastic calls with seed 42 differ at {d}"
-            )));
+            return Err(Error::other(format!("two stochastic calls with seed 42 differ at {d}")));
         }
         Ok(())
     })();
@@ -555,9 +508,7 @@ pub fn check_policy(
         let mut values = Vec::new();
         let mut step_inputs = Vec::new();
         for s in 0..t {
-            let rows: Vec<Tensor> = (0..n)
-                .map(|_| context.input_space.sample(&mut rng))
-                .collect();
+            let rows: Vec<Tensor> = (0..n).map(|_| context.input_space.sample(&mut rng)).collect();
             let v: Vec<_> = rows.iter().map(|x| x.view()).collect();
             let x = Tensor::stack(&v)?;
             let out = catch(|| policy.act(x.view(), ActMode::Stochastic { seed: s as u64 }))?;
@@ -582,21 +533,12 @@ pub fn check_policy(
             )
             .with(
                 rollout::TERMINATED,
-                Tensor::from_u8(
-                    &[t, n],
-                    (0..t * n).map(|i| (i == t * n - 1) as u8).collect(),
-                )?,
+                Tensor::from_u8(&[t, n], (0..t * n).map(|i| (i == t * n - 1) as u8).collect())?,
             )
             .with(rollout::TRUNCATED, Tensor::from_u8(&[t, n], trunc_flags)?)
             .with(rollout::NEXT_INPUTS, last.clone())
-            .with(
-                rollout::TRUNCATED_INDEX,
-                Tensor::from_i64(&[1], vec![n as i64])?,
-            )
-            .with(
-                rollout::TRUNCATED_INPUTS,
-                Tensor::stack(&[last.view().row(0)?])?,
-            );
+            .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[1], vec![n as i64])?)
+            .with(rollout::TRUNCATED_INPUTS, Tensor::stack(&[last.view().row(0)?])?);
         let metrics = catch(|| policy.learn(&batch))?;
         match metrics.iter().find(|(_, v)| !v.is_finite()) {
             Some((k, v)) => Err(Error::InvalidValue(format!("metric `{k}` is {v}"))),
@@ -730,9 +672,7 @@ pub fn check_world_model(
                 p.done.len()
             )));
         }
-        if p.done.iter().any(|d| !(0.0..=1.0).contains(d))
-            || p.reward.iter().any(|r| !r.is_finite())
-        {
+        if p.done.iter().any(|d| !(0.0..=1.0).contains(d)) || p.reward.iter().any(|r| !r.is_finite()) {
             return Err(Error::InvalidValue(
                 "done probabilities must be in [0, 1] and rewards finite".into(),
             ));
@@ -750,10 +690,7 @@ pub fn check_world_model(
         }
         Ok(())
     });
-    report.record_result(
-        "predictions are well formed (weights sum to 1, stds > 0)",
-        r,
-    );
+    report.record_result("predictions are well formed (weights sum to 1, stds > 0)", r);
 
     let r = catch(|| {
         let z = wm.encode(obs.view())?;
@@ -762,9 +699,7 @@ pub fn check_world_model(
         let a = wm.sample(&p, 1.0, 11)?;
         let a2 = wm.sample(&p, 1.0, 11)?;
         if let Some(d) = a.view().first_difference(a2.view()) {
-            return Err(Error::other(format!(
-                "two samples with seed 11 differ at {d}"
-            )));
+            return Err(Error::other(format!("two samples with seed 11 differ at {d}")));
         }
         shape_is(&a, &[b, spec.latent_dim], "sampled latents")?;
         if a.bitwise_eq(&wm.sample(&p, 1.0, 12)?) {
@@ -787,10 +722,7 @@ pub fn check_world_model(
         let batch = TensorDict::new()
             .with(sequences::OBS, Tensor::stack(&ov)?)
             .with(sequences::ACTIONS, Tensor::stack(&av)?)
-            .with(
-                sequences::REWARDS,
-                Tensor::from_f32(&[2, t], vec![0.5; 2 * t])?,
-            )
+            .with(sequences::REWARDS, Tensor::from_f32(&[2, t], vec![0.5; 2 * t])?)
             .with(sequences::DONES, Tensor::from_u8(&[2, t], vec![0; 2 * t])?);
         let m = wm.train(&batch)?;
         match m.iter().find(|(_, v)| !v.is_finite()) {
@@ -809,9 +741,7 @@ pub fn check_world_model(
         let z1 = wm.encode(obs.view())?;
         let z2 = other.encode(obs.view())?;
         if let Some(d) = z1.view().first_difference(z2.view()) {
-            return Err(Error::other(format!(
-                "latents differ after save and load at {d}"
-            )));
+            return Err(Error::other(format!("latents differ after save and load at {d}")));
         }
         let s = wm.initial_state(b)?;
         let p1 = wm.predict(s.view(), z1.view(), actions.view())?;

@@ -188,12 +188,7 @@ impl<E: Env> Env for EnvGuard<E> {
         self.spec.clone()
     }
 
-    fn reset(
-        &mut self,
-        seed: Option<u64>,
-        options: &Info,
-        mut obs: TensorViewMut<'_>,
-    ) -> Result<Info> {
+    fn reset(&mut self, seed: Option<u64>, options: &Info, mut obs: TensorViewMut<'_>) -> Result<Info> {
         if self.state == EpisodeState::Closed {
             return Err(Error::other(format!(
                 "env `{}` was closed; make a new one",
@@ -255,19 +250,14 @@ impl<E: Env> Env for EnvGuard<E> {
 
     fn render(&mut self, frame: TensorViewMut<'_>) -> Result<()> {
         match self.spec.render_size {
-            Some([h, w]) if frame.shape() == [h, w, 3] && frame.dtype() == DType::U8 => {
-                self.inner.render(frame)
-            }
+            Some([h, w]) if frame.shape() == [h, w, 3] && frame.dtype() == DType::U8 => self.inner.render(frame),
             Some([h, w]) => Err(Error::Shape(format!(
                 "render buffer {} {:?}; env `{}` renders u8 [{h}, {w}, 3]",
                 frame.dtype(),
                 frame.shape(),
                 self.spec.id
             ))),
-            None => Err(Error::Unsupported(format!(
-                "env `{}` does not render",
-                self.spec.id
-            ))),
+            None => Err(Error::Unsupported(format!("env `{}` does not render", self.spec.id))),
         }
     }
 

@@ -68,8 +68,7 @@ pub type EnvFactory = fn(config: &Json) -> Result<Box<dyn Env>>;
 /// Creates a policy from its config and the spaces it must serve.
 pub type PolicyFactory = fn(config: &Json, context: &PolicyContext) -> Result<Box<dyn Policy>>;
 /// Creates a world model from its config and the env's spaces.
-pub type WorldModelFactory =
-    fn(config: &Json, context: &WorldModelContext) -> Result<Box<dyn WorldModel>>;
+pub type WorldModelFactory = fn(config: &Json, context: &WorldModelContext) -> Result<Box<dyn WorldModel>>;
 
 /// A constructor of one kind of plugin.
 #[derive(Clone, Copy)]
@@ -144,10 +143,7 @@ pub fn no_config(config: &Json) -> Result<Json> {
             m.keys().next().cloned().unwrap_or_default(),
             "unknown key: this plugin takes no config",
         )),
-        other => Err(Error::config(
-            "<root>",
-            format!("expected a table, got {other}"),
-        )),
+        other => Err(Error::config("<root>", format!("expected a table, got {other}"))),
     }
 }
 
@@ -181,10 +177,7 @@ mod tests {
             "{e}"
         );
         let e = parse_config::<Cfg>(&serde_json::json!({"inner": {"rate": "fast"}})).unwrap_err();
-        assert!(
-            matches!(&e, Error::Config { key, .. } if key == "inner.rate"),
-            "{e}"
-        );
+        assert!(matches!(&e, Error::Config { key, .. } if key == "inner.rate"), "{e}");
     }
 
     #[test]
@@ -196,8 +189,6 @@ mod tests {
     #[test]
     fn no_config_rejects_keys() {
         assert!(no_config(&Json::Null).is_ok());
-        assert!(
-            matches!(no_config(&serde_json::json!({"x": 1})), Err(Error::Config { key, .. }) if key == "x")
-        );
+        assert!(matches!(no_config(&serde_json::json!({"x": 1})), Err(Error::Config { key, .. }) if key == "x"));
     }
 }

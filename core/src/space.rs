@@ -124,9 +124,7 @@ impl Serialize for Bounds {
     fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
         match self {
             Bounds::Scalar(v) => BoundsRepr::Scalar(Num::from_f64(*v)).serialize(s),
-            Bounds::PerElement(v) => {
-                BoundsRepr::Array(v.iter().map(|x| Num::from_f64(*x)).collect()).serialize(s)
-            }
+            Bounds::PerElement(v) => BoundsRepr::Array(v.iter().map(|x| Num::from_f64(*x)).collect()).serialize(s),
         }
     }
 }
@@ -136,9 +134,7 @@ impl<'de> Deserialize<'de> for Bounds {
         match BoundsRepr::deserialize(d)? {
             BoundsRepr::Scalar(n) => Ok(Bounds::Scalar(n.to_f64()?)),
             BoundsRepr::Array(v) => Ok(Bounds::PerElement(
-                v.iter()
-                    .map(|n| n.to_f64())
-                    .collect::<std::result::Result<_, _>>()?,
+                v.iter().map(|n| n.to_f64()).collect::<std::result::Result<_, _>>()?,
             )),
         }
     }
@@ -212,10 +208,7 @@ impl Space {
             Space::Box(b) => {
                 let n = numel(&b.shape);
                 if !b.low.len_ok(n) || !b.high.len_ok(n) {
-                    return bad(format!(
-                        "box bounds must have 1 or {n} values for shape {:?}",
-                        b.shape
-                    ));
+                    return bad(format!("box bounds must have 1 or {n} values for shape {:?}", b.shape));
                 }
                 if b.low.any_nan() || b.high.any_nan() {
                     return bad("box bounds contain NaN".into());
@@ -225,9 +218,7 @@ impl Space {
                     if lo > hi {
                         return bad(format!("box element {i}: low {lo} > high {hi}"));
                     }
-                    if b.dtype == DType::U8
-                        && (lo < 0.0 || hi > 255.0 || lo.fract() != 0.0 || hi.fract() != 0.0)
-                    {
+                    if b.dtype == DType::U8 && (lo < 0.0 || hi > 255.0 || lo.fract() != 0.0 || hi.fract() != 0.0) {
                         return bad(format!(
                             "u8 box element {i}: bounds [{lo}, {hi}] are not whole numbers within 0..=255"
                         ));
@@ -241,9 +232,7 @@ impl Space {
             Space::Discrete { n, .. } if *n == 0 => bad("Discrete(n) needs n >= 1".into()),
             Space::Discrete { .. } => Ok(()),
             Space::MultiDiscrete { nvec } => match nvec.iter().position(|&k| k == 0) {
-                Some(i) => bad(format!(
-                    "MultiDiscrete nvec[{i}] is 0; every entry must be >= 1"
-                )),
+                Some(i) => bad(format!("MultiDiscrete nvec[{i}] is 0; every entry must be >= 1")),
                 None => Ok(()),
             },
         }
@@ -252,11 +241,7 @@ impl Space {
     /// Why `value` is not a member of this space, or `None` when it is.
     pub fn why_not_contains(&self, value: TensorView<'_>) -> Option<String> {
         if value.dtype() != self.dtype() {
-            return Some(format!(
-                "dtype {} but the space wants {}",
-                value.dtype(),
-                self.dtype()
-            ));
+            return Some(format!("dtype {} but the space wants {}", value.dtype(), self.dtype()));
         }
         if value.shape() != self.shape().as_slice() {
             return Some(format!(
@@ -269,13 +254,11 @@ impl Space {
             Space::Box(b) => (0..value.numel()).find_map(|i| {
                 let x = value.get_f64(i);
                 let (lo, hi) = (b.low.at(i), b.high.at(i));
-                (x.is_nan() || x < lo || x > hi)
-                    .then(|| format!("element {i} is {x}, outside [{lo}, {hi}]"))
+                (x.is_nan() || x < lo || x > hi).then(|| format!("element {i} is {x}, outside [{lo}, {hi}]"))
             }),
             Space::Discrete { n, start } => {
                 let x = value.as_i64()?[0];
-                (x < *start || x >= start + *n as i64)
-                    .then(|| format!("{x} is outside {start}..{}", start + *n as i64))
+                (x < *start || x >= start + *n as i64).then(|| format!("{x} is outside {start}..{}", start + *n as i64))
             }
             Space::MultiDiscrete { nvec } => {
                 let v = value.as_i64()?;
@@ -324,14 +307,9 @@ impl Space {
                     }
                 }
             }
-            Space::Discrete { n, start } => {
-                Tensor::scalar_i64(start + rng.random_range(0..*n) as i64)
-            }
+            Space::Discrete { n, start } => Tensor::scalar_i64(start + rng.random_range(0..*n) as i64),
             Space::MultiDiscrete { nvec } => {
-                let v = nvec
-                    .iter()
-                    .map(|&k| rng.random_range(0..k) as i64)
-                    .collect();
+                let v = nvec.iter().map(|&k| rng.random_range(0..k) as i64).collect();
                 Tensor::from_i64(&[nvec.len()], v).expect("length matches shape")
             }
         }
@@ -397,9 +375,7 @@ mod tests {
             Space::uniform_box(&[2], DType::F32, f64::NEG_INFINITY, f64::INFINITY),
             Space::uniform_box(&[2], DType::F32, 0.0, f64::INFINITY),
             Space::Discrete { n: 5, start: -2 },
-            Space::MultiDiscrete {
-                nvec: vec![3, 1, 7],
-            },
+            Space::MultiDiscrete { nvec: vec![3, 1, 7] },
         ]
     }
 
@@ -411,11 +387,7 @@ mod tests {
             let mut b = ChaCha8Rng::seed_from_u64(3);
             for _ in 0..50 {
                 let x = s.sample(&mut a);
-                assert!(
-                    s.contains(x.view()),
-                    "{s:?}: {:?}",
-                    s.why_not_contains(x.view())
-                );
+                assert!(s.contains(x.view()), "{s:?}: {:?}", s.why_not_contains(x.view()));
                 assert!(x.bitwise_eq(&s.sample(&mut b)), "same seed, same sample");
             }
         }
@@ -441,10 +413,7 @@ mod tests {
                 .unwrap()
                 .contains("element 1")
         );
-        assert!(
-            b.why_not_contains(Tensor::vector(vec![f32::NAN, 0.0]).view())
-                .is_some()
-        );
+        assert!(b.why_not_contains(Tensor::vector(vec![f32::NAN, 0.0]).view()).is_some());
         assert!(
             b.why_not_contains(Tensor::vector(vec![0.0; 3]).view())
                 .unwrap()
@@ -464,22 +433,10 @@ mod tests {
 
     #[test]
     fn validate_catches_malformed_spaces() {
-        assert!(
-            Space::uniform_box(&[2], DType::F32, 1.0, -1.0)
-                .validate()
-                .is_err()
-        );
-        assert!(
-            Space::uniform_box(&[2], DType::U8, 0.0, 300.0)
-                .validate()
-                .is_err()
-        );
+        assert!(Space::uniform_box(&[2], DType::F32, 1.0, -1.0).validate().is_err());
+        assert!(Space::uniform_box(&[2], DType::U8, 0.0, 300.0).validate().is_err());
         assert!(Space::discrete(0).validate().is_err());
-        assert!(
-            Space::MultiDiscrete { nvec: vec![2, 0] }
-                .validate()
-                .is_err()
-        );
+        assert!(Space::MultiDiscrete { nvec: vec![2, 0] }.validate().is_err());
         let wrong_len = Space::box_per_element(&[3], DType::F32, vec![0.0; 2], vec![1.0; 3]);
         assert!(wrong_len.validate().is_err());
     }
@@ -495,8 +452,7 @@ mod tests {
 
     #[test]
     fn unknown_json_fields_are_rejected() {
-        let e =
-            serde_json::from_str::<Space>(r#"{"type":"discrete","n":3,"strat":1}"#).unwrap_err();
+        let e = serde_json::from_str::<Space>(r#"{"type":"discrete","n":3,"strat":1}"#).unwrap_err();
         assert!(e.to_string().contains("strat"), "{e}");
     }
 }

@@ -383,9 +383,7 @@ impl<'a> TensorView<'a> {
             .split_first()
             .ok_or_else(|| Error::Shape("cannot take a row of a scalar".into()))?;
         if i >= b {
-            return Err(Error::Shape(format!(
-                "row {i} out of range for leading axis {b}"
-            )));
+            return Err(Error::Shape(format!("row {i} out of range for leading axis {b}")));
         }
         let n = numel(rest);
         let data = match self.data {
@@ -428,10 +426,7 @@ impl<'a> TensorView<'a> {
         }
         let idx = match (self.data, other.data) {
             (DataRef::U8(a), DataRef::U8(b)) => a.iter().zip(b).position(|(x, y)| x != y),
-            (DataRef::F32(a), DataRef::F32(b)) => a
-                .iter()
-                .zip(b)
-                .position(|(x, y)| x.to_bits() != y.to_bits()),
+            (DataRef::F32(a), DataRef::F32(b)) => a.iter().zip(b).position(|(x, y)| x.to_bits() != y.to_bits()),
             (DataRef::I64(a), DataRef::I64(b)) => a.iter().zip(b).position(|(x, y)| x != y),
             _ => unreachable!("dtypes were compared above"),
         }?;
@@ -562,9 +557,7 @@ impl<'a> TensorViewMut<'a> {
                 values.len(),
                 buf.len()
             ))),
-            None => Err(Error::Shape(format!(
-                "wrote f32 values into a {dtype} buffer"
-            ))),
+            None => Err(Error::Shape(format!("wrote f32 values into a {dtype} buffer"))),
         }
     }
 
@@ -582,9 +575,7 @@ impl<'a> TensorViewMut<'a> {
                 values.len(),
                 buf.len()
             ))),
-            None => Err(Error::Shape(format!(
-                "wrote u8 values into a {dtype} buffer"
-            ))),
+            None => Err(Error::Shape(format!("wrote u8 values into a {dtype} buffer"))),
         }
     }
 
@@ -619,9 +610,7 @@ impl<'a> TensorViewMut<'a> {
             .split_first()
             .ok_or_else(|| Error::Shape("cannot take a row of a scalar".into()))?;
         if i >= b {
-            return Err(Error::Shape(format!(
-                "row {i} out of range for leading axis {b}"
-            )));
+            return Err(Error::Shape(format!("row {i} out of range for leading axis {b}")));
         }
         let n = numel(rest);
         let data = match self.data {
@@ -645,9 +634,7 @@ impl<'a> TensorViewMut<'a> {
             DataMut::I64(v) => v.chunks_mut(n).take(b).map(DataMut::I64).collect(),
         };
         if numel(rest) == 0 {
-            return Err(Error::Shape(
-                "cannot split an empty tensor into rows".into(),
-            ));
+            return Err(Error::Shape("cannot split an empty tensor into rows".into()));
         }
         Ok(rows
             .into_iter()
@@ -660,20 +647,11 @@ impl<'a> TensorViewMut<'a> {
     pub fn fill_bytes(&mut self, mut fill: impl FnMut() -> u8) {
         match &mut self.data {
             DataMut::U8(v) => v.iter_mut().for_each(|x| *x = fill()),
-            DataMut::F32(v) => v.iter_mut().for_each(|x| {
-                *x = f32::from_bits(u32::from_le_bytes([fill(), fill(), fill(), fill()]))
-            }),
+            DataMut::F32(v) => v
+                .iter_mut()
+                .for_each(|x| *x = f32::from_bits(u32::from_le_bytes([fill(), fill(), fill(), fill()]))),
             DataMut::I64(v) => v.iter_mut().for_each(|x| {
-                *x = i64::from_le_bytes([
-                    fill(),
-                    fill(),
-                    fill(),
-                    fill(),
-                    fill(),
-                    fill(),
-                    fill(),
-                    fill(),
-                ])
+                *x = i64::from_le_bytes([fill(), fill(), fill(), fill(), fill(), fill(), fill(), fill()])
             }),
         }
     }
@@ -703,15 +681,9 @@ mod tests {
     fn first_difference_names_the_element() {
         let a = Tensor::from_u8(&[4], vec![1, 2, 3, 4]).unwrap();
         let b = Tensor::from_u8(&[4], vec![1, 2, 9, 4]).unwrap();
-        assert_eq!(
-            a.view().first_difference(b.view()).unwrap(),
-            "element 2: 3 vs 9"
-        );
+        assert_eq!(a.view().first_difference(b.view()).unwrap(), "element 2: 3 vs 9");
         let nan = Tensor::vector(vec![f32::NAN]);
-        assert!(
-            nan.bitwise_eq(&nan.clone()),
-            "the same NaN bits compare equal"
-        );
+        assert!(nan.bitwise_eq(&nan.clone()), "the same NaN bits compare equal");
     }
 
     #[test]

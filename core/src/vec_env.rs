@@ -147,21 +147,19 @@ impl VecEnv {
                 .map_err(|e| with_index(i, e))
         };
         let results: Vec<Result<()>> = match &self.pool {
-            Some(pool) => pool.install(|| {
-                self.slots
-                    .par_iter_mut()
-                    .zip(rows)
-                    .enumerate()
-                    .map(run)
-                    .collect()
-            }),
-            None => self
-                .slots
-                .iter_mut()
-                .zip(rows)
-                .enumerate()
-                .map(run)
-                .collect(),
+            Some(pool) => {
+                let chunk = self.slots.len().div_ceil(pool.current_num_threads());
+                pool.install(|| {
+                    self.slots
+                        .par_iter_mut()
+                        .zip(rows)
+                        .enumerate()
+                        .with_min_len(chunk)
+                        .map(run)
+                        .collect()
+                })
+            }
+            None => self.slots.iter_mut().zip(rows).enumerate().map(run).collect(),
         };
         results.into_iter().collect::<Result<()>>()?;
         Ok(&self.obs)
@@ -188,10 +186,7 @@ impl VecEnv {
          -> Result<(Transition, Option<EpisodeStats>)> {
             let mut obs = obs;
             let action = actions.row(i)?;
-            let t = slot
-                .env
-                .step(action, obs.reborrow())
-                .map_err(|e| with_index(i, e))?;
+            let t = slot.env.step(action, obs.reborrow()).map_err(|e| with_index(i, e))?;
             slot.episode_return += t.reward;
             slot.length += 1;
             let mut stats = None;
@@ -205,22 +200,25 @@ impl VecEnv {
                 });
                 slot.episode_return = 0.0;
                 slot.length = 0;
-                slot.env
-                    .reset(None, &Info::new(), obs)
-                    .map_err(|e| with_index(i, e))?;
+                slot.env.reset(None, &Info::new(), obs).map_err(|e| with_index(i, e))?;
             }
             Ok((t, stats))
         };
         let results: Vec<Result<(Transition, Option<EpisodeStats>)>> = match &self.pool {
-            Some(pool) => pool.install(|| {
-                self.slots
-                    .par_iter_mut()
-                    .zip(obs_rows)
-                    .zip(final_rows)
-                    .enumerate()
-                    .map(run)
-                    .collect()
-            }),
+            Some(pool) => {
+                // One contiguous chunk of envs per thread: no more tasks than threads.
+                let chunk = n.div_ceil(pool.current_num_threads());
+                pool.install(|| {
+                    self.slots
+                        .par_iter_mut()
+                        .zip(obs_rows)
+                        .zip(final_rows)
+                        .enumerate()
+                        .with_min_len(chunk)
+                        .map(run)
+                        .collect()
+                })
+            }
             None => self
                 .slots
                 .iter_mut()

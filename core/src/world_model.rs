@@ -92,10 +92,7 @@ impl Mixture {
 
     /// [`Mixture::sample`] with a fresh ChaCha8 generator seeded by `seed`.
     pub fn sample_seeded(&self, seed: u64, temperature: f32) -> Result<Tensor> {
-        self.sample(
-            &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
-            temperature,
-        )
+        self.sample(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed), temperature)
     }
 
     /// `[B, L]`: the mixture mean, `sum_k w_k mu_k`.
@@ -192,12 +189,7 @@ pub trait WorldModel: Send {
     /// One step: from `state` (`[B, S]`), the current latent `z` (`[B, L]`) and the action
     /// taken (`[B, A...]`), the next state and the distribution of the next latent, the
     /// reward and the done probability.
-    fn predict(
-        &mut self,
-        state: TensorView<'_>,
-        z: TensorView<'_>,
-        action: TensorView<'_>,
-    ) -> Result<Prediction>;
+    fn predict(&mut self, state: TensorView<'_>, z: TensorView<'_>, action: TensorView<'_>) -> Result<Prediction>;
 
     /// `[B, F]` the policy's input at a time step, from the current latent and the state
     /// that summarises the episode so far. Each model documents what the features are.

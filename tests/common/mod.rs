@@ -34,14 +34,9 @@ pub fn repo() -> PathBuf {
 /// Compiles a C source of the repo into a shared library in `out_dir`.
 pub fn compile_c_plugin(src: &str, out_dir: &Path) -> PathBuf {
     let src = repo().join(src);
-    let out = out_dir.join(format!(
-        "lib{}.so",
-        src.file_stem().unwrap().to_string_lossy()
-    ));
+    let out = out_dir.join(format!("lib{}.so", src.file_stem().unwrap().to_string_lossy()));
     let status = Command::new(std::env::var("CC").unwrap_or_else(|_| "cc".into()))
-        .args([
-            "-shared", "-fPIC", "-O1", "-Wall", "-Wextra", "-Werror", "-I",
-        ])
+        .args(["-shared", "-fPIC", "-O1", "-Wall", "-Wextra", "-Werror", "-I"])
         .arg(repo().join("core/abi/include"))
         .arg(&src)
         .arg("-o")

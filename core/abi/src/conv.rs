@@ -48,9 +48,7 @@ unsafe fn parts<'a>(t: *const WmTensor) -> Result<(&'a WmTensor, &'a [usize], DT
     let shape: &[usize] = if t.ndim == 0 {
         &[]
     } else if t.shape.is_null() {
-        return Err(Error::Shape(
-            "tensor with dimensions but a null shape".into(),
-        ));
+        return Err(Error::Shape("tensor with dimensions but a null shape".into()));
     } else {
         unsafe { std::slice::from_raw_parts(t.shape, t.ndim as usize) }
     };
@@ -81,27 +79,15 @@ pub unsafe fn view<'a>(t: *const WmTensor) -> Result<TensorView<'a>> {
     let data = unsafe {
         match dtype {
             DType::U8 => DataRef::U8(std::slice::from_raw_parts(
-                if n == 0 {
-                    dangling()
-                } else {
-                    t.data as *const u8
-                },
+                if n == 0 { dangling() } else { t.data as *const u8 },
                 n,
             )),
             DType::F32 => DataRef::F32(std::slice::from_raw_parts(
-                if n == 0 {
-                    dangling()
-                } else {
-                    t.data as *const f32
-                },
+                if n == 0 { dangling() } else { t.data as *const f32 },
                 n,
             )),
             DType::I64 => DataRef::I64(std::slice::from_raw_parts(
-                if n == 0 {
-                    dangling()
-                } else {
-                    t.data as *const i64
-                },
+                if n == 0 { dangling() } else { t.data as *const i64 },
                 n,
             )),
         }
@@ -119,27 +105,15 @@ pub unsafe fn view_mut<'a>(t: *const WmTensor) -> Result<TensorViewMut<'a>> {
     let data = unsafe {
         match dtype {
             DType::U8 => DataMut::U8(std::slice::from_raw_parts_mut(
-                if n == 0 {
-                    dangling()
-                } else {
-                    t.data as *mut u8
-                },
+                if n == 0 { dangling() } else { t.data as *mut u8 },
                 n,
             )),
             DType::F32 => DataMut::F32(std::slice::from_raw_parts_mut(
-                if n == 0 {
-                    dangling()
-                } else {
-                    t.data as *mut f32
-                },
+                if n == 0 { dangling() } else { t.data as *mut f32 },
                 n,
             )),
             DType::I64 => DataMut::I64(std::slice::from_raw_parts_mut(
-                if n == 0 {
-                    dangling()
-                } else {
-                    t.data as *mut i64
-                },
+                if n == 0 { dangling() } else { t.data as *mut i64 },
                 n,
             )),
         }
@@ -233,11 +207,7 @@ unsafe extern "C" fn collect_alloc(
         let mut t = Tensor::zeros(dtype, &shape);
         let ptr = ffi_tensor_mut(&mut t.view_mut()).data;
         c.tensors.push((name, t));
-        Some(if n == 0 {
-            dangling::<u8>() as *mut c_void
-        } else {
-            ptr
-        })
+        Some(if n == 0 { dangling::<u8>() as *mut c_void } else { ptr })
     };
     std::panic::catch_unwind(std::panic::AssertUnwindSafe(run))
         .ok()
@@ -259,9 +229,7 @@ pub fn tensor_sink(c: &mut Collected) -> WmTensorSink {
 /// `sink` must point to a valid `WmTensorSink`.
 pub unsafe fn sink_tensor(sink: *const WmTensorSink, name: &str, t: &Tensor) -> Result<()> {
     let s = unsafe { sink.as_ref() }.ok_or_else(|| Error::other("null output sink"))?;
-    let alloc = s
-        .alloc
-        .ok_or_else(|| Error::other("output sink without alloc"))?;
+    let alloc = s.alloc.ok_or_else(|| Error::other("output sink without alloc"))?;
     let ptr = unsafe {
         alloc(
             s.ctx,
@@ -332,7 +300,6 @@ pub unsafe fn json_arg(b: WmBytes) -> Result<serde_json::Value> {
 /// # Safety
 /// `b` must describe readable bytes.
 pub unsafe fn path_arg(b: WmBytes) -> Result<std::path::PathBuf> {
-    let s = std::str::from_utf8(unsafe { b.as_slice() })
-        .map_err(|_| Error::Io("path is not UTF-8".into()))?;
+    let s = std::str::from_utf8(unsafe { b.as_slice() }).map_err(|_| Error::Io("path is not UTF-8".into()))?;
     Ok(std::path::PathBuf::from(s))
 }

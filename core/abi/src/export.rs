@@ -8,8 +8,8 @@ use std::ffi::{CString, c_char, c_void};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use wm_core::check::panic_message;
 use wm_core::{
-    ActMode, Env, Error, Factory, Info, Mixture, Policy, PolicyContext, Prediction, Result,
-    StaticPlugin, Tensor, WorldModel, WorldModelContext, status,
+    ActMode, Env, Error, Factory, Info, Mixture, Policy, PolicyContext, Prediction, Result, StaticPlugin, Tensor,
+    WorldModel, WorldModelContext, status,
 };
 
 struct Instance<T> {
@@ -19,11 +19,7 @@ struct Instance<T> {
 
 /// Runs `f` on the instance behind `inst`: refuses a poisoned instance, catches panics (and
 /// poisons the instance), and writes error messages to `err`.
-unsafe fn call<T>(
-    inst: *mut c_void,
-    err: *const WmSink,
-    f: impl FnOnce(&mut T) -> Result<()>,
-) -> i32 {
+unsafe fn call<T>(inst: *mut c_void, err: *const WmSink, f: impl FnOnce(&mut T) -> Result<()>) -> i32 {
     let Some(inst) = (unsafe { (inst as *mut Instance<T>).as_mut() }) else {
         unsafe { sink_write(err, b"null instance pointer") };
         return status::ERROR;
@@ -128,9 +124,7 @@ unsafe extern "C" fn env_step(
     unsafe {
         call(inst, err, |e: &mut EnvObj| {
             let t = e.step(view(action)?, view_mut(obs)?)?;
-            let r = result
-                .as_mut()
-                .ok_or_else(|| Error::other("null step result"))?;
+            let r = result.as_mut().ok_or_else(|| Error::other("null step result"))?;
             *r = WmStepResult {
                 reward: t.reward,
                 terminated: t.terminated as u8,
@@ -144,11 +138,7 @@ unsafe extern "C" fn env_step(
     }
 }
 
-unsafe extern "C" fn env_render(
-    inst: *mut c_void,
-    frame: *const WmTensor,
-    err: *const WmSink,
-) -> i32 {
+unsafe extern "C" fn env_render(inst: *mut c_void, frame: *const WmTensor, err: *const WmSink) -> i32 {
     unsafe { call(inst, err, |e: &mut EnvObj| e.render(view_mut(frame)?)) }
 }
 
@@ -251,11 +241,7 @@ unsafe extern "C" fn wm_encode(
     out: *const WmTensorSink,
     err: *const WmSink,
 ) -> i32 {
-    unsafe {
-        call(inst, err, |w: &mut WmObj| {
-            sink_tensor(out, "z", &w.encode(view(obs)?)?)
-        })
-    }
+    unsafe { call(inst, err, |w: &mut WmObj| sink_tensor(out, "z", &w.encode(view(obs)?)?)) }
 }
 
 unsafe extern "C" fn wm_decode(
@@ -264,11 +250,7 @@ unsafe extern "C" fn wm_decode(
     out: *const WmTensorSink,
     err: *const WmSink,
 ) -> i32 {
-    unsafe {
-        call(inst, err, |w: &mut WmObj| {
-            sink_tensor(out, "obs", &w.decode(view(z)?)?)
-        })
-    }
+    unsafe { call(inst, err, |w: &mut WmObj| sink_tensor(out, "obs", &w.decode(view(z)?)?)) }
 }
 
 unsafe extern "C" fn wm_initial_state(
@@ -337,9 +319,7 @@ unsafe extern "C" fn wm_sample(
     unsafe {
         call(inst, err, |w: &mut WmObj| {
             let d = dict_from_ffi(prediction, n)?;
-            let f32s = |name: &str| -> Result<Vec<f32>> {
-                Ok(d.get(name)?.view().expect_f32(name)?.to_vec())
-            };
+            let f32s = |name: &str| -> Result<Vec<f32>> { Ok(d.get(name)?.view().expect_f32(name)?.to_vec()) };
             let p = Prediction {
                 state: d.get("state")?.clone(),
                 mixture: Mixture {
@@ -426,29 +406,24 @@ unsafe extern "C" fn plugin_create(
             let p = (ctx as *const StaticPlugin)
                 .as_ref()
                 .ok_or_else(|| Error::other("null plugin context"))?;
-            let slot = instance
-                .as_mut()
-                .ok_or_else(|| Error::other("null instance slot"))?;
+            let slot = instance.as_mut().ok_or_else(|| Error::other("null instance slot"))?;
             let config = json_arg(config)?;
             let context = json_arg(context)?;
-            let parse_ctx =
-                |what: &str| Error::other(format!("the host passed a malformed {what} context"));
+            let parse_ctx = |what: &str| Error::other(format!("the host passed a malformed {what} context"));
             let ptr = match p.factory {
                 Factory::Env(f) => Box::into_raw(Box::new(Instance {
                     poisoned: None,
                     obj: f(&config)?,
                 })) as *mut c_void,
                 Factory::Policy(f) => {
-                    let c: PolicyContext =
-                        serde_json::from_value(context).map_err(|_| parse_ctx("policy"))?;
+                    let c: PolicyContext = serde_json::from_value(context).map_err(|_| parse_ctx("policy"))?;
                     Box::into_raw(Box::new(Instance {
                         poisoned: None,
                         obj: f(&config, &c)?,
                     })) as *mut c_void
                 }
                 Factory::WorldModel(f) => {
-                    let c: WorldModelContext =
-                        serde_json::from_value(context).map_err(|_| parse_ctx("world-model"))?;
+                    let c: WorldModelContext = serde_json::from_value(context).map_err(|_| parse_ctx("world-model"))?;
                     Box::into_raw(Box::new(Instance {
                         poisoned: None,
                         obj: f(&config, &c)?,
@@ -497,9 +472,7 @@ impl Exported {
                 vtable: match p.factory {
                     Factory::Env(_) => &ENV_VTABLE as *const WmEnvVTable as *const c_void,
                     Factory::Policy(_) => &POLICY_VTABLE as *const WmPolicyVTable as *const c_void,
-                    Factory::WorldModel(_) => {
-                        &WM_VTABLE as *const WmWorldModelVTable as *const c_void
-                    }
+                    Factory::WorldModel(_) => &WM_VTABLE as *const WmWorldModelVTable as *const c_void,
                 },
             })
             .collect();
@@ -538,8 +511,7 @@ macro_rules! export_plugins {
         /// The wmrun plugin entry point (generated by `wm_abi::export_plugins!`).
         #[unsafe(no_mangle)]
         pub extern "C" fn wmrun_plugin_entry() -> *const $crate::ffi::WmLibrary {
-            static LIBRARY: ::std::sync::OnceLock<$crate::export::Exported> =
-                ::std::sync::OnceLock::new();
+            static LIBRARY: ::std::sync::OnceLock<$crate::export::Exported> = ::std::sync::OnceLock::new();
             ::std::panic::catch_unwind(|| {
                 LIBRARY
                     .get_or_init(|| $crate::export::Exported::new($plugins))

@@ -126,9 +126,7 @@ pub struct WmEnvVTable {
     /// `sizeof(WmEnvVTable)` as the plugin was built.
     pub struct_size: usize,
     /// Writes the `EnvSpec` as JSON to `out`.
-    pub spec: Option<
-        unsafe extern "C" fn(inst: *mut c_void, out: *const WmSink, err: *const WmSink) -> i32,
-    >,
+    pub spec: Option<unsafe extern "C" fn(inst: *mut c_void, out: *const WmSink, err: *const WmSink) -> i32>,
     /// Resets (seed used when `has_seed` is 1), fills `obs`, writes the info JSON to `info`.
     pub reset: Option<
         unsafe extern "C" fn(
@@ -153,9 +151,7 @@ pub struct WmEnvVTable {
         ) -> i32,
     >,
     /// Fills an RGB `[h, w, 3]` u8 frame (null: the env does not render).
-    pub render: Option<
-        unsafe extern "C" fn(inst: *mut c_void, frame: *const WmTensor, err: *const WmSink) -> i32,
-    >,
+    pub render: Option<unsafe extern "C" fn(inst: *mut c_void, frame: *const WmTensor, err: *const WmSink) -> i32>,
     /// Releases resources; may be called twice.
     pub close: Option<unsafe extern "C" fn(inst: *mut c_void, err: *const WmSink) -> i32>,
     /// Frees the instance. Never fails; called exactly once.
@@ -169,9 +165,7 @@ pub struct WmPolicyVTable {
     /// `sizeof(WmPolicyVTable)` as the plugin was built.
     pub struct_size: usize,
     /// Writes the `PolicySpec` as JSON.
-    pub spec: Option<
-        unsafe extern "C" fn(inst: *mut c_void, out: *const WmSink, err: *const WmSink) -> i32,
-    >,
+    pub spec: Option<unsafe extern "C" fn(inst: *mut c_void, out: *const WmSink, err: *const WmSink) -> i32>,
     /// Acts on a `[B, F...]` batch; allocates and fills `actions` `[B, A...]`, `log_probs` `[B]`
     /// f32 and `values` `[B]` f32 through `out`. `deterministic` 1 or 0 (then draws from `seed`).
     pub act: Option<
@@ -195,11 +189,9 @@ pub struct WmPolicyVTable {
         ) -> i32,
     >,
     /// Saves to a path (UTF-8).
-    pub save:
-        Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
+    pub save: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
     /// Loads from a path (UTF-8).
-    pub load:
-        Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
+    pub load: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
     /// Frees the instance.
     pub destroy: Option<unsafe extern "C" fn(inst: *mut c_void)>,
 }
@@ -211,9 +203,7 @@ pub struct WmWorldModelVTable {
     /// `sizeof(WmWorldModelVTable)` as the plugin was built.
     pub struct_size: usize,
     /// Writes the `WorldModelSpec` as JSON.
-    pub spec: Option<
-        unsafe extern "C" fn(inst: *mut c_void, out: *const WmSink, err: *const WmSink) -> i32,
-    >,
+    pub spec: Option<unsafe extern "C" fn(inst: *mut c_void, out: *const WmSink, err: *const WmSink) -> i32>,
     /// `obs` `[B, O...]` to `z` `[B, L]`.
     pub encode: Option<
         unsafe extern "C" fn(
@@ -234,12 +224,7 @@ pub struct WmWorldModelVTable {
     >,
     /// `state` `[B, S]`.
     pub initial_state: Option<
-        unsafe extern "C" fn(
-            inst: *mut c_void,
-            batch: usize,
-            out: *const WmTensorSink,
-            err: *const WmSink,
-        ) -> i32,
+        unsafe extern "C" fn(inst: *mut c_void, batch: usize, out: *const WmTensorSink, err: *const WmSink) -> i32,
     >,
     /// Outputs `state`, `weights`, `means`, `stds`, `reward`, `done`.
     pub predict: Option<
@@ -285,11 +270,9 @@ pub struct WmWorldModelVTable {
         ) -> i32,
     >,
     /// Saves to a path.
-    pub save:
-        Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
+    pub save: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
     /// Loads from a path.
-    pub load:
-        Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
+    pub load: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
     /// Frees the instance.
     pub destroy: Option<unsafe extern "C" fn(inst: *mut c_void)>,
 }
@@ -311,12 +294,7 @@ pub struct WmPluginDesc {
     pub ctx: *const c_void,
     /// Validates a JSON config and writes it back with defaults filled in (may be null).
     pub resolve_config: Option<
-        unsafe extern "C" fn(
-            ctx: *const c_void,
-            config: WmBytes,
-            out: *const WmSink,
-            err: *const WmSink,
-        ) -> i32,
+        unsafe extern "C" fn(ctx: *const c_void, config: WmBytes, out: *const WmSink, err: *const WmSink) -> i32,
     >,
     /// Creates an instance from a JSON config and a JSON context (spaces, seed).
     pub create: Option<

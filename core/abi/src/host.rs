@@ -12,9 +12,9 @@ use std::ffi::{CStr, c_char, c_void};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use wm_core::{
-    ActMode, ActOutput, Env, EnvSpec, Error, Info, Json, Metrics, Mixture, PluginKind, Policy,
-    PolicyContext, PolicySpec, Prediction, Result, Tensor, TensorDict, TensorView, TensorViewMut,
-    Transition, WorldModel, WorldModelContext, WorldModelSpec, status,
+    ActMode, ActOutput, Env, EnvSpec, Error, Info, Json, Metrics, Mixture, PluginKind, Policy, PolicyContext,
+    PolicySpec, Prediction, Result, Tensor, TensorDict, TensorView, TensorViewMut, Transition, WorldModel,
+    WorldModelContext, WorldModelSpec, status,
 };
 
 /// An open plugin library.
@@ -43,15 +43,8 @@ pub struct PluginHandle {
     /// Description.
     pub description: String,
     ctx: *const c_void,
-    resolve:
-        Option<unsafe extern "C" fn(*const c_void, WmBytes, *const WmSink, *const WmSink) -> i32>,
-    create: unsafe extern "C" fn(
-        *const c_void,
-        WmBytes,
-        WmBytes,
-        *mut *mut c_void,
-        *const WmSink,
-    ) -> i32,
+    resolve: Option<unsafe extern "C" fn(*const c_void, WmBytes, *const WmSink, *const WmSink) -> i32>,
+    create: unsafe extern "C" fn(*const c_void, WmBytes, WmBytes, *mut *mut c_void, *const WmSink) -> i32,
     vtable: *const c_void,
 }
 
@@ -120,12 +113,8 @@ pub fn load_library(path: &Path) -> Result<Vec<PluginHandle>> {
         _lib: lib,
     });
     let desc = std::panic::catch_unwind(|| unsafe { entry() }).unwrap_or(std::ptr::null());
-    let library = unsafe { desc.as_ref() }.ok_or_else(|| {
-        Error::Load(format!(
-            "{}: {ENTRY_SYMBOL}() returned null",
-            path.display()
-        ))
-    })?;
+    let library = unsafe { desc.as_ref() }
+        .ok_or_else(|| Error::Load(format!("{}: {ENTRY_SYMBOL}() returned null", path.display())))?;
     if library.abi_version != ABI_VERSION {
         return Err(Error::Load(format!(
             "{} was built for wmrun plugin ABI version {}, but this wmrun speaks version {ABI_VERSION}: rebuild the plugin against this wmrun's wm-abi or wmrun_plugin.h",
@@ -143,10 +132,7 @@ pub fn load_library(path: &Path) -> Result<Vec<PluginHandle>> {
     }
     let mut out = Vec::new();
     for i in 0..library.num_plugins as usize {
-        let d = unsafe {
-            &*((library.plugins as *const u8).add(i * library.plugin_desc_size)
-                as *const WmPluginDesc)
-        };
+        let d = unsafe { &*((library.plugins as *const u8).add(i * library.plugin_desc_size) as *const WmPluginDesc) };
         let name = unsafe { c_str(d.name, "name")? };
         let kind = PluginKind::from_code(d.kind).ok_or_else(|| {
             Error::Load(format!(
@@ -155,12 +141,9 @@ pub fn load_library(path: &Path) -> Result<Vec<PluginHandle>> {
                 d.kind
             ))
         })?;
-        let create = d.create.ok_or_else(|| {
-            Error::Load(format!(
-                "{}: plugin `{name}` has no create function",
-                path.display()
-            ))
-        })?;
+        let create = d
+            .create
+            .ok_or_else(|| Error::Load(format!("{}: plugin `{name}` has no create function", path.display())))?;
         if d.vtable.is_null() {
             return Err(Error::Load(format!(
                 "{}: plugin `{name}` has no function table",
@@ -203,11 +186,8 @@ fn ffi_call(f: impl FnOnce(*const WmSink) -> i32) -> Result<()> {
 }
 
 fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8], what: &str, plugin: &str) -> Result<T> {
-    serde_json::from_slice(bytes).map_err(|e| {
-        Error::other(format!(
-            "plugin `{plugin}` returned a malformed {what}: {e}"
-        ))
-    })
+    serde_json::from_slice(bytes)
+        .map_err(|e| Error::other(format!("plugin `{plugin}` returned a malformed {what}: {e}")))
 }
 
 impl PluginHandle {
@@ -229,12 +209,7 @@ impl PluginHandle {
         parse_json(&out, "resolved config", &self.name)
     }
 
-    fn create_instance(
-        &self,
-        want: PluginKind,
-        config: &Json,
-        context: &Json,
-    ) -> Result<*mut c_void> {
+    fn create_instance(&self, want: PluginKind, config: &Json, context: &Json) -> Result<*mut c_void> {
         if self.kind != want {
             return Err(Error::other(format!(
                 "plugin `{}` is a {} plugin, not a {want} plugin",
@@ -278,8 +253,7 @@ impl PluginHandle {
                 self.name
             )));
         }
-        let inst =
-            self.create_instance(PluginKind::Env, config, &Json::Object(Default::default()))?;
+        let inst = self.create_instance(PluginKind::Env, config, &Json::Object(Default::default()))?;
         let mut env = DynEnv {
             _lib: self.lib.clone(),
             vt,
@@ -298,38 +272,35 @@ impl PluginHandle {
 
     /// Creates a policy instance for `context`.
     pub fn create_policy(&self, config: &Json, context: &PolicyContext) -> Result<Box<dyn Policy>> {
-        let vt: WmPolicyVTable = unsafe { read_table(self.vtable) }.ok_or_else(|| {
-            Error::Load(format!("plugin `{}`: malformed policy table", self.name))
-        })?;
+        let vt: WmPolicyVTable = unsafe { read_table(self.vtable) }
+            .ok_or_else(|| Error::Load(format!("plugin `{}`: malformed policy table", self.name)))?;
         if vt.spec.is_none() || vt.act.is_none() || vt.destroy.is_none() {
             return Err(Error::Load(format!(
                 "plugin `{}`: its policy table needs spec, act and destroy",
                 self.name
             )));
         }
-        let inst =
-            self.create_instance(PluginKind::Policy, config, &serde_json::to_value(context)?)?;
-        Ok(Box::new(DynPolicy {
+        let inst = self.create_instance(PluginKind::Policy, config, &serde_json::to_value(context)?)?;
+        let mut p = DynPolicy {
             _lib: self.lib.clone(),
             vt,
             inst,
             name: self.name.clone(),
             poisoned: None,
-        }))
+            spec: None,
+        };
+        let spec_fn = vt.spec.expect("checked above");
+        let mut out = Vec::new();
+        let sink = vec_sink(&mut out);
+        p.call(|err| unsafe { spec_fn(inst, &sink, err) })?;
+        p.spec = Some(parse_json(&out, "policy spec", &self.name)?);
+        Ok(Box::new(p))
     }
 
     /// Creates a world-model instance for `context`.
-    pub fn create_world_model(
-        &self,
-        config: &Json,
-        context: &WorldModelContext,
-    ) -> Result<Box<dyn WorldModel>> {
-        let vt: WmWorldModelVTable = unsafe { read_table(self.vtable) }.ok_or_else(|| {
-            Error::Load(format!(
-                "plugin `{}`: malformed world-model table",
-                self.name
-            ))
-        })?;
+    pub fn create_world_model(&self, config: &Json, context: &WorldModelContext) -> Result<Box<dyn WorldModel>> {
+        let vt: WmWorldModelVTable = unsafe { read_table(self.vtable) }
+            .ok_or_else(|| Error::Load(format!("plugin `{}`: malformed world-model table", self.name)))?;
         let required = [
             vt.spec.is_none(),
             vt.encode.is_none(),
@@ -344,18 +315,21 @@ impl PluginHandle {
                 self.name
             )));
         }
-        let inst = self.create_instance(
-            PluginKind::WorldModel,
-            config,
-            &serde_json::to_value(context)?,
-        )?;
-        Ok(Box::new(DynWorldModel {
+        let inst = self.create_instance(PluginKind::WorldModel, config, &serde_json::to_value(context)?)?;
+        let mut w = DynWorldModel {
             _lib: self.lib.clone(),
             vt,
             inst,
             name: self.name.clone(),
             poisoned: None,
-        }))
+            spec: None,
+        };
+        let spec_fn = vt.spec.expect("checked above");
+        let mut out = Vec::new();
+        let sink = vec_sink(&mut out);
+        w.call(|err| unsafe { spec_fn(inst, &sink, err) })?;
+        w.spec = Some(parse_json(&out, "world-model spec", &self.name)?);
+        Ok(Box::new(w))
     }
 }
 
@@ -378,6 +352,15 @@ trait Poisonable {
 
 fn unsupported(name: &str, what: &str) -> Error {
     Error::Unsupported(format!("plugin `{name}` does not implement {what}"))
+}
+
+/// Parses a metrics object; `null` (how JSON writes NaN) becomes NaN again.
+fn metrics_from(bytes: &[u8], name: &str) -> Result<Metrics> {
+    if bytes.is_empty() {
+        return Ok(Metrics::new());
+    }
+    let m: std::collections::BTreeMap<String, Option<f64>> = parse_json(bytes, "metrics", name)?;
+    Ok(m.into_iter().map(|(k, v)| (k, v.unwrap_or(f64::NAN))).collect())
 }
 
 fn info_from(bytes: &[u8], name: &str) -> Result<Info> {
@@ -412,12 +395,7 @@ impl Env for DynEnv {
         self.spec.clone().expect("spec is read at creation")
     }
 
-    fn reset(
-        &mut self,
-        seed: Option<u64>,
-        options: &Info,
-        mut obs: TensorViewMut<'_>,
-    ) -> Result<Info> {
+    fn reset(&mut self, seed: Option<u64>, options: &Info, mut obs: TensorViewMut<'_>) -> Result<Info> {
         let f = self.vt.reset.expect("checked at creation");
         let opts = if options.is_empty() {
             Vec::new()
@@ -460,10 +438,7 @@ impl Env for DynEnv {
     }
 
     fn render(&mut self, mut frame: TensorViewMut<'_>) -> Result<()> {
-        let f = self
-            .vt
-            .render
-            .ok_or_else(|| unsupported(&self.name, "render"))?;
+        let f = self.vt.render.ok_or_else(|| unsupported(&self.name, "render"))?;
         let t = ffi_tensor_mut(&mut frame);
         let inst = self.inst;
         self.call(|err| unsafe { f(inst, &t, err) })
@@ -493,6 +468,7 @@ struct DynPolicy {
     inst: *mut c_void,
     name: String,
     poisoned: Option<String>,
+    spec: Option<PolicySpec>,
 }
 
 // SAFETY: as for DynEnv.
@@ -512,15 +488,7 @@ fn path_bytes(path: &Path) -> Result<Vec<u8>> {
 
 impl Policy for DynPolicy {
     fn spec(&self) -> PolicySpec {
-        // spec() cannot fail in the trait; a failing plugin gets an error at its next call.
-        let f = self.vt.spec.expect("checked at creation");
-        let mut out = Vec::new();
-        let sink = vec_sink(&mut out);
-        let r = ffi_call(|err| unsafe { f(self.inst, &sink, err) });
-        match r.and_then(|_| parse_json(&out, "policy spec", &self.name)) {
-            Ok(s) => s,
-            Err(e) => panic!("policy `{}` failed to report its spec: {e}", self.name),
-        }
+        self.spec.clone().expect("spec is read at creation")
     }
 
     fn act(&mut self, inputs: TensorView<'_>, mode: ActMode) -> Result<ActOutput> {
@@ -542,27 +510,17 @@ impl Policy for DynPolicy {
     }
 
     fn learn(&mut self, batch: &TensorDict) -> Result<Metrics> {
-        let f = self
-            .vt
-            .learn
-            .ok_or_else(|| unsupported(&self.name, "learn"))?;
+        let f = self.vt.learn.ok_or_else(|| unsupported(&self.name, "learn"))?;
         let named = ffi_named(batch);
         let mut out = Vec::new();
         let sink = vec_sink(&mut out);
         let inst = self.inst;
         self.call(|err| unsafe { f(inst, named.as_ptr(), named.len(), &sink, err) })?;
-        if out.is_empty() {
-            Ok(Metrics::new())
-        } else {
-            parse_json(&out, "metrics", &self.name)
-        }
+        metrics_from(&out, &self.name)
     }
 
     fn save(&self, path: &Path) -> Result<()> {
-        let f = self
-            .vt
-            .save
-            .ok_or_else(|| unsupported(&self.name, "save"))?;
+        let f = self.vt.save.ok_or_else(|| unsupported(&self.name, "save"))?;
         let p = path_bytes(path)?;
         if let Some(m) = &self.poisoned {
             return Err(Error::Poisoned(m.clone()));
@@ -571,10 +529,7 @@ impl Policy for DynPolicy {
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let f = self
-            .vt
-            .load
-            .ok_or_else(|| unsupported(&self.name, "load"))?;
+        let f = self.vt.load.ok_or_else(|| unsupported(&self.name, "load"))?;
         let p = path_bytes(path)?;
         let inst = self.inst;
         self.call(|err| unsafe { f(inst, WmBytes::from_slice(&p), err) })
@@ -596,6 +551,7 @@ struct DynWorldModel {
     inst: *mut c_void,
     name: String,
     poisoned: Option<String>,
+    spec: Option<WorldModelSpec>,
 }
 
 // SAFETY: as for DynEnv.
@@ -608,10 +564,7 @@ impl Poisonable for DynWorldModel {
 }
 
 impl DynWorldModel {
-    fn collect(
-        &mut self,
-        f: impl FnOnce(*mut c_void, *const WmTensorSink, *const WmSink) -> i32,
-    ) -> Result<Collected> {
+    fn collect(&mut self, f: impl FnOnce(*mut c_void, *const WmTensorSink, *const WmSink) -> i32) -> Result<Collected> {
         let mut c = Collected::default();
         let sink = tensor_sink(&mut c);
         let inst = self.inst;
@@ -635,14 +588,7 @@ fn prediction_from(mut c: Collected) -> Result<Prediction> {
 
 impl WorldModel for DynWorldModel {
     fn spec(&self) -> WorldModelSpec {
-        let f = self.vt.spec.expect("checked at creation");
-        let mut out = Vec::new();
-        let sink = vec_sink(&mut out);
-        let r = ffi_call(|err| unsafe { f(self.inst, &sink, err) });
-        match r.and_then(|_| parse_json(&out, "world-model spec", &self.name)) {
-            Ok(s) => s,
-            Err(e) => panic!("world model `{}` failed to report its spec: {e}", self.name),
-        }
+        self.spec.clone().expect("spec is read at creation")
     }
 
     fn encode(&mut self, obs: TensorView<'_>) -> Result<Tensor> {
@@ -652,27 +598,17 @@ impl WorldModel for DynWorldModel {
     }
 
     fn decode(&mut self, z: TensorView<'_>) -> Result<Tensor> {
-        let f = self
-            .vt
-            .decode
-            .ok_or_else(|| unsupported(&self.name, "decode"))?;
+        let f = self.vt.decode.ok_or_else(|| unsupported(&self.name, "decode"))?;
         let t = ffi_tensor(&z);
-        self.collect(|i, s, e| unsafe { f(i, &t, s, e) })?
-            .take("obs")
+        self.collect(|i, s, e| unsafe { f(i, &t, s, e) })?.take("obs")
     }
 
     fn initial_state(&mut self, batch: usize) -> Result<Tensor> {
         let f = self.vt.initial_state.expect("checked at creation");
-        self.collect(|i, s, e| unsafe { f(i, batch, s, e) })?
-            .take("state")
+        self.collect(|i, s, e| unsafe { f(i, batch, s, e) })?.take("state")
     }
 
-    fn predict(
-        &mut self,
-        state: TensorView<'_>,
-        z: TensorView<'_>,
-        action: TensorView<'_>,
-    ) -> Result<Prediction> {
+    fn predict(&mut self, state: TensorView<'_>, z: TensorView<'_>, action: TensorView<'_>) -> Result<Prediction> {
         let f = self.vt.predict.expect("checked at creation");
         let (st, zt, at) = (ffi_tensor(&state), ffi_tensor(&z), ffi_tensor(&action));
         prediction_from(self.collect(|i, s, e| unsafe { f(i, &st, &zt, &at, s, e) })?)
@@ -697,34 +633,22 @@ impl WorldModel for DynWorldModel {
             .with("reward", Tensor::vector(p.reward.clone()))
             .with("done", Tensor::vector(p.done.clone()));
         let named = ffi_named(&d);
-        self.collect(|i, s, e| unsafe {
-            f(i, named.as_ptr(), named.len(), temperature, seed, s, e)
-        })?
-        .take("z")
+        self.collect(|i, s, e| unsafe { f(i, named.as_ptr(), named.len(), temperature, seed, s, e) })?
+            .take("z")
     }
 
     fn train(&mut self, batch: &TensorDict) -> Result<Metrics> {
-        let f = self
-            .vt
-            .train
-            .ok_or_else(|| unsupported(&self.name, "train"))?;
+        let f = self.vt.train.ok_or_else(|| unsupported(&self.name, "train"))?;
         let named = ffi_named(batch);
         let mut out = Vec::new();
         let sink = vec_sink(&mut out);
         let inst = self.inst;
         self.call(|err| unsafe { f(inst, named.as_ptr(), named.len(), &sink, err) })?;
-        if out.is_empty() {
-            Ok(Metrics::new())
-        } else {
-            parse_json(&out, "metrics", &self.name)
-        }
+        metrics_from(&out, &self.name)
     }
 
     fn save(&self, path: &Path) -> Result<()> {
-        let f = self
-            .vt
-            .save
-            .ok_or_else(|| unsupported(&self.name, "save"))?;
+        let f = self.vt.save.ok_or_else(|| unsupported(&self.name, "save"))?;
         let p = path_bytes(path)?;
         if let Some(m) = &self.poisoned {
             return Err(Error::Poisoned(m.clone()));
@@ -733,10 +657,7 @@ impl WorldModel for DynWorldModel {
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let f = self
-            .vt
-            .load
-            .ok_or_else(|| unsupported(&self.name, "load"))?;
+        let f = self.vt.load.ok_or_else(|| unsupported(&self.name, "load"))?;
         let p = path_bytes(path)?;
         let inst = self.inst;
         self.call(|err| unsafe { f(inst, WmBytes::from_slice(&p), err) })

@@ -129,9 +129,7 @@ const SECTIONS: [&str; 4] = ["run", "env", "policy", "world_model"];
 /// that is not valid TOML is taken as a plain string.
 pub fn parse_value(raw: &str) -> toml::Value {
     match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
-        Ok(mut t) => t
-            .remove("v")
-            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
         Err(_) => toml::Value::String(raw.to_string()),
     }
 }
@@ -140,22 +138,16 @@ pub fn parse_value(raw: &str) -> toml::Value {
 pub fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
     let parts: Vec<&str> = key.split('.').collect();
     if parts.iter().any(|p| p.is_empty()) {
-        return Err(Error::config(
-            key,
-            "malformed key in --set (use section.key=value)",
-        ));
+        return Err(Error::config(key, "malformed key in --set (use section.key=value)"));
     }
     let mut t = table;
     for (i, p) in parts[..parts.len() - 1].iter().enumerate() {
         let entry = t
             .entry(p.to_string())
             .or_insert_with(|| toml::Value::Table(Default::default()));
-        t = entry.as_table_mut().ok_or_else(|| {
-            Error::config(
-                parts[..=i].join("."),
-                "is not a table, so it cannot have keys",
-            )
-        })?;
+        t = entry
+            .as_table_mut()
+            .ok_or_else(|| Error::config(parts[..=i].join("."), "is not a table, so it cannot have keys"))?;
     }
     t.insert(parts[parts.len() - 1].to_string(), value);
     Ok(())
@@ -165,19 +157,12 @@ fn toml_to_json(v: toml::Value) -> Json {
     serde_json::to_value(v).unwrap_or(Json::Null)
 }
 
-fn plugin_section(
-    table: &mut toml::Table,
-    key: &str,
-    name_override: Option<String>,
-) -> Result<Option<PluginSection>> {
+fn plugin_section(table: &mut toml::Table, key: &str, name_override: Option<String>) -> Result<Option<PluginSection>> {
     let section = match table.remove(key) {
         None => toml::Table::new(),
         Some(toml::Value::Table(t)) => t,
         Some(other) => {
-            return Err(Error::config(
-                key,
-                format!("must be a table, got {}", other.type_str()),
-            ));
+            return Err(Error::config(key, format!("must be a table, got {}", other.type_str())));
         }
     };
     let mut section = section;
@@ -209,8 +194,8 @@ fn plugin_section(
 impl RunConfig {
     /// Builds a config from TOML text (may be empty) and command-line overrides.
     pub fn from_toml_str(text: &str, o: &Overrides) -> Result<Self> {
-        let mut table: toml::Table = toml::from_str(text)
-            .map_err(|e| Error::config("<file>", format!("not valid TOML: {e}")))?;
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| Error::config("<file>", format!("not valid TOML: {e}")))?;
         for s in &o.sets {
             let (k, v) = s
                 .split_once('=')
@@ -223,19 +208,11 @@ impl RunConfig {
                 format!("unknown section (expected one of: {})", SECTIONS.join(", ")),
             ));
         }
-        let run_json = toml_to_json(
-            table
-                .remove("run")
-                .unwrap_or(toml::Value::Table(Default::default())),
-        );
+        let run_json = toml_to_json(table.remove("run").unwrap_or(toml::Value::Table(Default::default())));
         let run: RunSection = parse_config(&run_json).map_err(|e| e.in_section("run"))?;
         run.validate()?;
-        let env = plugin_section(&mut table, "env", o.env.clone())?.ok_or_else(|| {
-            Error::config(
-                "env.name",
-                "no env given: pass --env NAME or set [env] name",
-            )
-        })?;
+        let env = plugin_section(&mut table, "env", o.env.clone())?
+            .ok_or_else(|| Error::config("env.name", "no env given: pass --env NAME or set [env] name"))?;
         let policy = plugin_section(&mut table, "policy", o.policy.clone())?.ok_or_else(|| {
             Error::config(
                 "policy.name",
@@ -258,14 +235,13 @@ impl RunConfig {
     /// Reads a TOML file (if given) and applies the overrides.
     pub fn load(path: Option<&Path>, o: &Overrides) -> Result<Self> {
         let text = match path {
-            Some(p) => std::fs::read_to_string(p)
-                .map_err(|e| Error::Io(format!("cannot read config {}: {e}", p.display())))?,
+            Some(p) => {
+                std::fs::read_to_string(p).map_err(|e| Error::Io(format!("cannot read config {}: {e}", p.display())))?
+            }
             None => String::new(),
         };
         Self::from_toml_str(&text, o).map_err(|e| match (path, e) {
-            (Some(p), Error::Config { key, message }) => {
-                Error::config(key, format!("{message} (in {})", p.display()))
-            }
+            (Some(p), Error::Config { key, message }) => Error::config(key, format!("{message} (in {})", p.display())),
             (_, e) => e,
         })
     }
@@ -297,10 +273,7 @@ impl RunConfig {
                     t.insert(
                         k,
                         toml::Value::try_from(v).map_err(|e| {
-                            Error::other(format!(
-                                "config of `{}` cannot be written as TOML: {e}",
-                                s.name
-                            ))
+                            Error::other(format!("config of `{}` cannot be written as TOML: {e}", s.name))
                         })?,
                     );
                 }
@@ -363,32 +336,16 @@ mod tests {
 
     #[test]
     fn unknown_keys_and_wrong_types_name_the_key() {
-        let e =
-            RunConfig::from_toml_str("[run]\nseeed = 1\n", &names("reach", "random")).unwrap_err();
-        assert!(
-            matches!(&e, Error::Config { key, .. } if key == "run.seeed"),
-            "{e}"
-        );
-        let e = RunConfig::from_toml_str("[run]\nseed = \"one\"\n", &names("reach", "random"))
-            .unwrap_err();
-        assert!(
-            matches!(&e, Error::Config { key, .. } if key == "run.seed"),
-            "{e}"
-        );
-        let e =
-            RunConfig::from_toml_str("[trainer]\nx = 1\n", &names("reach", "random")).unwrap_err();
-        assert!(
-            matches!(&e, Error::Config { key, .. } if key == "trainer"),
-            "{e}"
-        );
+        let e = RunConfig::from_toml_str("[run]\nseeed = 1\n", &names("reach", "random")).unwrap_err();
+        assert!(matches!(&e, Error::Config { key, .. } if key == "run.seeed"), "{e}");
+        let e = RunConfig::from_toml_str("[run]\nseed = \"one\"\n", &names("reach", "random")).unwrap_err();
+        assert!(matches!(&e, Error::Config { key, .. } if key == "run.seed"), "{e}");
+        let e = RunConfig::from_toml_str("[trainer]\nx = 1\n", &names("reach", "random")).unwrap_err();
+        assert!(matches!(&e, Error::Config { key, .. } if key == "trainer"), "{e}");
         let e = RunConfig::from_toml_str("", &Overrides::default()).unwrap_err();
         assert!(e.to_string().contains("--env"), "{e}");
-        let e = RunConfig::from_toml_str("[run]\nnum_envs = 0\n", &names("reach", "random"))
-            .unwrap_err();
-        assert!(
-            matches!(&e, Error::Config { key, .. } if key == "run.num_envs"),
-            "{e}"
-        );
+        let e = RunConfig::from_toml_str("[run]\nnum_envs = 0\n", &names("reach", "random")).unwrap_err();
+        assert!(matches!(&e, Error::Config { key, .. } if key == "run.num_envs"), "{e}");
     }
 
     #[test]

@@ -29,9 +29,7 @@ pub fn svg(title: &str, points: &[(u64, f64)], smooth: usize) -> String {
     let xmax = points.iter().map(|p| p.0).max().unwrap_or(1).max(1) as f64;
     let (mut ymin, mut ymax) = points
         .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
-            (a.min(p.1), b.max(p.1))
-        });
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
     if (ymax - ymin).abs() < 1e-9 {
         ymin -= 1.0;
         ymax += 1.0;
@@ -116,9 +114,7 @@ fn fmt_num(v: f64) -> String {
 }
 
 fn escape(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
 #[cfg(test)]

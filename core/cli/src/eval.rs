@@ -54,8 +54,8 @@ pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<E
     let (venv, mut agent) = build(registry, &mut config, 1)?;
     drop(venv);
     agent.load(&run_dir.join("checkpoints"))?;
-    let entry = registry.find(wm_core::PluginKind::Env, &config.env.name)?;
-    let mut env = wm_core::EnvGuard::new(entry.make_env(&config.env.config)?)?;
+    let (entry, env_config) = registry.lookup(wm_core::PluginKind::Env, &config.env.name, &config.env.config)?;
+    let mut env = wm_core::EnvGuard::new(entry.make_env(&env_config)?)?;
     let mut report = EvalReport {
         returns: Vec::new(),
         lengths: Vec::new(),
@@ -100,15 +100,11 @@ pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<E
 /// Writes RGB `[h, w, 3]` frames as a looping GIF (`delay_cs` hundredths of a second per
 /// frame), atomically.
 pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
-    let first = frames
-        .first()
-        .ok_or_else(|| Error::other("no frames to record"))?;
+    let first = frames.first().ok_or_else(|| Error::other("no frames to record"))?;
     let (h, w) = match first.shape() {
         [h, w, 3] => (*h, *w),
         s => {
-            return Err(Error::Shape(format!(
-                "frames of shape {s:?}, expected [h, w, 3]"
-            )));
+            return Err(Error::Shape(format!("frames of shape {s:?}, expected [h, w, 3]")));
         }
     };
     let (w16, h16) = (
@@ -117,14 +113,12 @@ pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
     );
     let mut bytes = Vec::new();
     {
-        let mut enc = gif::Encoder::new(&mut bytes, w16, h16, &[])
-            .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
+        let mut enc =
+            gif::Encoder::new(&mut bytes, w16, h16, &[]).map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
         enc.set_repeat(gif::Repeat::Infinite)
             .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
         for f in frames {
-            let px = f
-                .as_u8()
-                .ok_or_else(|| Error::Shape("frames must be u8".into()))?;
+            let px = f.as_u8().ok_or_else(|| Error::Shape("frames must be u8".into()))?;
             let mut frame = gif::Frame::from_rgb_speed(w16, h16, px, 10);
             frame.delay = delay_cs;
             enc.write_frame(&frame)

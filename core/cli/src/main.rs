@@ -35,6 +35,26 @@ enum Command {
     Plugins(PluginsArgs),
     /// Run the conformance suite on a plugin (by name) or on every plugin of a library (by path).
     Check(CheckArgs),
+    /// Print the resolved config of a run (every default filled in) without running it.
+    Config(TrainArgs),
+    /// Measure env steps per second on one thread and on a vector env.
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    /// The env plugin to measure.
+    #[arg(long)]
+    env: String,
+    /// A config key of the env, `key=value` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Steps per measurement.
+    #[arg(long, default_value_t = 20_000)]
+    steps: u64,
+    /// Envs in the vector-env measurements.
+    #[arg(long, default_value_t = 8)]
+    num_envs: usize,
 }
 
 #[derive(Args, Debug, Default)]
@@ -116,11 +136,8 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<ExitCode> {
     let registry = || Registry::with_plugins(&cli.plugins);
     let t = &cli.train;
-    let has_train_args = t.env.is_some()
-        || t.policy.is_some()
-        || t.world_model.is_some()
-        || t.config.is_some()
-        || !t.sets.is_empty();
+    let has_train_args =
+        t.env.is_some() || t.policy.is_some() || t.world_model.is_some() || t.config.is_some() || !t.sets.is_empty();
     if cli.command.is_some() && has_train_args {
         return Err(Error::other(
             "training options (--env, --policy, --world-model, --config, --set) go after the subcommand, e.g. `wmrun train --env reach --policy random`",
@@ -185,6 +202,36 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Check(a)) => check(&cli.plugins, a),
+        Some(Command::Config(a)) => {
+            let overrides = Overrides {
+                env: a.env,
+                policy: a.policy,
+                world_model: a.world_model,
+                sets: a.sets,
+            };
+            let mut config = RunConfig::load(a.config.as_deref(), &overrides)?;
+            let r = registry()?;
+            wmrun::train::build(&r, &mut config, 1)?;
+            print!("{}", config.to_toml()?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Bench(a)) => {
+            let config = plugin_config(&a.sets)?;
+            let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+            let threads: Vec<usize> = (1..=cores).collect();
+            let rows = wmrun::bench::bench_env(&registry()?, &a.env, &config, a.steps, a.num_envs, &threads)?;
+            println!("env `{}` ({} cores available)", a.env, cores);
+            println!("{:<22} {:>14} {:>12}", "configuration", "steps/s", "us/step");
+            for r in rows {
+                println!(
+                    "{:<22} {:>14.0} {:>12.2}",
+                    r.label,
+                    r.steps_per_sec,
+                    1e6 / r.steps_per_sec
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 
@@ -228,16 +275,21 @@ fn looks_like_path(s: &str) -> bool {
     s.contains('/') || s.ends_with(".so") || s.ends_with(".dylib") || Path::new(s).is_file()
 }
 
-fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
-    let mut registry = Registry::with_plugins(plugin_paths)?;
-    let mut config_table = toml::Table::new();
-    for s in &a.sets {
+/// A plugin config from `--set key=value` arguments.
+fn plugin_config(sets: &[String]) -> Result<Json> {
+    let mut table = toml::Table::new();
+    for s in sets {
         let (k, v) = s
             .split_once('=')
             .ok_or_else(|| Error::config(s.as_str(), "--set wants key=value"))?;
-        set_dotted(&mut config_table, k.trim(), parse_value(v.trim()))?;
+        set_dotted(&mut table, k.trim(), parse_value(v.trim()))?;
     }
-    let config: Json = serde_json::to_value(&config_table)?;
+    Ok(serde_json::to_value(&table)?)
+}
+
+fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
+    let mut registry = Registry::with_plugins(plugin_paths)?;
+    let config = plugin_config(&a.sets)?;
     let kind = a.kind.as_deref().map(parse_kind).transpose()?;
     let targets: Vec<Entry> = if looks_like_path(&a.target) {
         let path = PathBuf::from(&a.target);
@@ -269,9 +321,8 @@ fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
     }
     let spaces = match &a.env {
         Some(name) => {
-            let env = registry
-                .find(PluginKind::Env, name)?
-                .make_env(&Json::Null)?;
+            let (entry, cfg) = registry.lookup(PluginKind::Env, name, &Json::Null)?;
+            let env = entry.make_env(&cfg)?;
             let s = env.spec();
             vec![(s.observation_space, s.action_space)]
         }

@@ -4,21 +4,14 @@
 use std::path::{Path, PathBuf};
 use wm_abi::PluginHandle;
 use wm_core::plugin::{Factory, Json};
-use wm_core::{
-    Env, Error, PluginKind, Policy, PolicyContext, Result, StaticPlugin, WorldModel,
-    WorldModelContext,
-};
+use wm_core::{Env, Error, PluginKind, Policy, PolicyContext, Result, StaticPlugin, WorldModel, WorldModelContext};
 
 /// Every plugin the `wmrun` binary links in.
 pub fn builtin_plugins() -> Vec<&'static StaticPlugin> {
-    [
-        wm_env_reach::PLUGINS,
-        wm_policy_random::PLUGINS,
-        wm_linear_wm::PLUGINS,
-    ]
-    .into_iter()
-    .flatten()
-    .collect()
+    [wm_env_reach::PLUGINS, wm_policy_random::PLUGINS, wm_linear_wm::PLUGINS]
+        .into_iter()
+        .flatten()
+        .collect()
 }
 
 /// Where a plugin came from.
@@ -106,11 +99,7 @@ impl Entry {
     }
 
     /// Creates a world model.
-    pub fn make_world_model(
-        &self,
-        config: &Json,
-        context: &WorldModelContext,
-    ) -> Result<Box<dyn WorldModel>> {
+    pub fn make_world_model(&self, config: &Json, context: &WorldModelContext) -> Result<Box<dyn WorldModel>> {
         match &self.source {
             Source::Static(StaticPlugin {
                 factory: Factory::WorldModel(f),
@@ -174,12 +163,7 @@ impl Registry {
     pub fn load_path(&mut self, path: &Path) -> Result<Vec<Entry>> {
         if path.is_dir() {
             let mut libs: Vec<PathBuf> = std::fs::read_dir(path)
-                .map_err(|e| {
-                    Error::Load(format!(
-                        "cannot read plugin directory {}: {e}",
-                        path.display()
-                    ))
-                })?
+                .map_err(|e| Error::Load(format!("cannot read plugin directory {}: {e}", path.display())))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|p| p.extension().is_some_and(|x| x == "so" || x == "dylib"))
                 .collect();
@@ -200,11 +184,7 @@ impl Registry {
         let handles = wm_abi::load_library(path)?;
         let mut added = Vec::new();
         for h in handles {
-            if let Some(prev) = self
-                .entries
-                .iter()
-                .find(|e| e.kind == h.kind && e.name == h.name)
-            {
+            if let Some(prev) = self.entries.iter().find(|e| e.kind == h.kind && e.name == h.name) {
                 return Err(Error::Load(format!(
                     "duplicate {} plugin name `{}`: provided by {} and by {}; remove one of them or rename the plugin",
                     h.kind,
@@ -234,10 +214,14 @@ impl Registry {
 
     /// The plugin of `kind` called `name`, or an error listing the available names.
     pub fn find(&self, kind: PluginKind, name: &str) -> Result<&Entry> {
-        if let Some(e) = self
-            .entries
-            .iter()
-            .find(|e| e.kind == kind && e.name == name)
+        if let Some(e) = self.entries.iter().find(|e| e.kind == kind && e.name == name) {
+            return Ok(e);
+        }
+        if let Some((prefix, _)) = name.split_once(':')
+            && let Some(e) = self
+                .entries
+                .iter()
+                .find(|e| e.kind == kind && e.name.strip_suffix(':') == Some(prefix))
         {
             return Ok(e);
         }
@@ -257,6 +241,42 @@ impl Registry {
             "no {kind} plugin called `{name}`.{hint} Available: {}. Load more with --plugin PATH or {PLUGIN_PATH_VAR}.",
             names.join(", ")
         )))
+    }
+
+    /// The plugin of `kind` for a user-facing `name`, and its config for that name.
+    ///
+    /// A *family* plugin is registered under a name ending in `:` (`gym:`) and serves every
+    /// name with that prefix (`gym:CarRacing-v3`); the part after the colon reaches the plugin
+    /// as the config key `id`. A config that already has another `id` is an error.
+    pub fn lookup(&self, kind: PluginKind, name: &str, config: &Json) -> Result<(&Entry, Json)> {
+        let e = self.find(kind, name)?;
+        if e.name == name || !e.name.ends_with(':') {
+            return Ok((e, config.clone()));
+        }
+        let id = &name[e.name.len()..];
+        if id.is_empty() {
+            return Err(Error::config(
+                "name",
+                format!("`{name}` needs a name after the colon, e.g. {}SOMETHING", e.name),
+            ));
+        }
+        let mut map = match config {
+            Json::Null => serde_json::Map::new(),
+            Json::Object(m) => m.clone(),
+            other => return Err(Error::config("<root>", format!("expected a table, got {other}"))),
+        };
+        match map.get("id") {
+            Some(Json::String(existing)) if existing != id => {
+                return Err(Error::config(
+                    "id",
+                    format!("is `{existing}` but the plugin name `{name}` says `{id}`"),
+                ));
+            }
+            _ => {
+                map.insert("id".into(), Json::String(id.to_string()));
+            }
+        }
+        Ok((e, Json::Object(map)))
     }
 
     /// Every entry called `name`, whatever its kind.
@@ -298,6 +318,26 @@ mod tests {
         let e = r.find(PluginKind::Env, "reech").err().unwrap().to_string();
         assert!(e.contains("Did you mean reach"), "{e}");
         assert!(r.find(PluginKind::Policy, "reach").is_err());
+    }
+
+    #[test]
+    fn family_plugins_serve_every_prefixed_name() {
+        let mut r = Registry::builtin();
+        let mut family = r.entries[0].clone();
+        family.name = "fam:".into();
+        r.entries.push(family);
+        let (e, cfg) = r
+            .lookup(PluginKind::Env, "fam:Thing-v1", &serde_json::json!({"x": 1}))
+            .unwrap();
+        assert_eq!(e.name, "fam:");
+        assert_eq!(cfg, serde_json::json!({"x": 1, "id": "Thing-v1"}));
+        assert!(r.lookup(PluginKind::Env, "fam:", &Json::Null).is_err());
+        assert!(
+            r.lookup(PluginKind::Env, "fam:A", &serde_json::json!({"id": "B"}))
+                .is_err()
+        );
+        let (e, cfg) = r.lookup(PluginKind::Env, "reach", &Json::Null).unwrap();
+        assert_eq!((e.name.as_str(), cfg), ("reach", Json::Null));
     }
 
     #[test]

@@ -27,8 +27,8 @@ use std::time::Instant;
 use wm_core::batch::{rollout, sequences};
 use wm_core::plugin::Json;
 use wm_core::{
-    ActMode, DType, EnvSpec, Error, Metrics, PluginKind, Policy, PolicyContext, Result, Space,
-    Tensor, TensorDict, TensorView, VecEnv, WorldModel, WorldModelContext,
+    ActMode, DType, EnvSpec, Error, Metrics, PluginKind, Policy, PolicyContext, Result, Space, Tensor, TensorDict,
+    TensorView, VecEnv, WorldModel, WorldModelContext,
 };
 
 /// The models of an agent: a policy, optionally behind a world model.
@@ -40,15 +40,11 @@ pub struct Agent {
 }
 
 /// Builds the envs, world model and policy of a config, resolving every plugin config.
-pub fn build(
-    registry: &Registry,
-    config: &mut RunConfig,
-    num_envs: usize,
-) -> Result<(VecEnv, Agent)> {
-    let env_entry = registry.find(PluginKind::Env, &config.env.name)?;
-    config.env.config = env_entry
-        .resolve_config(&config.env.config)
+pub fn build(registry: &Registry, config: &mut RunConfig, num_envs: usize) -> Result<(VecEnv, Agent)> {
+    let (env_entry, env_config) = registry
+        .lookup(PluginKind::Env, &config.env.name, &config.env.config)
         .map_err(|e| e.in_section("env"))?;
+    config.env.config = env_entry.resolve_config(&env_config).map_err(|e| e.in_section("env"))?;
     let mut envs = Vec::with_capacity(num_envs);
     for _ in 0..num_envs {
         envs.push(
@@ -62,9 +58,11 @@ pub fn build(
     let mut world_model = None;
     let mut input_space = spec.observation_space.clone();
     if let Some(w) = &mut config.world_model {
-        let entry = registry.find(PluginKind::WorldModel, &w.name)?;
+        let (entry, wm_config) = registry
+            .lookup(PluginKind::WorldModel, &w.name, &w.config)
+            .map_err(|e| e.in_section("world_model"))?;
         w.config = entry
-            .resolve_config(&w.config)
+            .resolve_config(&wm_config)
             .map_err(|e| e.in_section("world_model"))?;
         let ctx = WorldModelContext {
             observation_space: spec.observation_space.clone(),
@@ -74,17 +72,14 @@ pub fn build(
         let wm = entry
             .make_world_model(&w.config, &ctx)
             .map_err(|e| e.in_section("world_model"))?;
-        input_space = Space::uniform_box(
-            &[wm.spec().feature_dim],
-            DType::F32,
-            f64::NEG_INFINITY,
-            f64::INFINITY,
-        );
+        input_space = Space::uniform_box(&[wm.spec().feature_dim], DType::F32, f64::NEG_INFINITY, f64::INFINITY);
         world_model = Some(wm);
     }
-    let pentry = registry.find(PluginKind::Policy, &config.policy.name)?;
+    let (pentry, policy_config) = registry
+        .lookup(PluginKind::Policy, &config.policy.name, &config.policy.config)
+        .map_err(|e| e.in_section("policy"))?;
     config.policy.config = pentry
-        .resolve_config(&config.policy.config)
+        .resolve_config(&policy_config)
         .map_err(|e| e.in_section("policy"))?;
     let pctx = PolicyContext {
         input_space,
@@ -94,23 +89,13 @@ pub fn build(
     let policy = pentry
         .make_policy(&config.policy.config, &pctx)
         .map_err(|e| e.in_section("policy"))?;
-    Ok((
-        venv,
-        Agent {
-            world_model,
-            policy,
-        },
-    ))
+    Ok((venv, Agent { world_model, policy }))
 }
 
 impl Agent {
     /// The policy inputs for a batch of observations under the given world-model state.
     /// Returns `(inputs, latents)`; latents are `None` without a world model.
-    pub fn inputs(
-        &mut self,
-        obs: TensorView<'_>,
-        state: Option<&Tensor>,
-    ) -> Result<(Tensor, Option<Tensor>)> {
+    pub fn inputs(&mut self, obs: TensorView<'_>, state: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
         match (&mut self.world_model, state) {
             (Some(wm), Some(s)) => {
                 let z = wm.encode(obs)?;
@@ -123,8 +108,7 @@ impl Agent {
 
     /// Saves the policy (and world model) into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir)
-            .map_err(|e| Error::Io(format!("cannot create {}: {e}", dir.display())))?;
+        std::fs::create_dir_all(dir).map_err(|e| Error::Io(format!("cannot create {}: {e}", dir.display())))?;
         self.policy.save(&dir.join("policy.ckpt"))?;
         if let Some(wm) = &self.world_model {
             wm.save(&dir.join("world_model.ckpt"))?;
@@ -230,12 +214,8 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
     let num_envs = config.run.num_envs;
     let (mut venv, mut agent) = build(registry, &mut config, num_envs)?;
     let dir = Path::new(&config.run.out_dir).join(config.run_name());
-    std::fs::create_dir_all(&dir).map_err(|e| {
-        Error::Io(format!(
-            "cannot create run directory {}: {e}",
-            dir.display()
-        ))
-    })?;
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| Error::Io(format!("cannot create run directory {}: {e}", dir.display())))?;
     wm_core::write_atomic(&dir.join("config.toml"), config.to_toml()?.as_bytes())?;
     let spec: EnvSpec = venv.spec().clone();
     let run = &config.run;
@@ -248,8 +228,10 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
         bar.set_draw_target(ProgressDrawTarget::hidden());
     }
     bar.set_style(
-        ProgressStyle::with_template("{spinner} train [{elapsed_precise}] {wide_bar} {human_pos}/{human_len} steps ({per_sec}, ETA {eta}) {msg}")
-            .expect("valid template"),
+        ProgressStyle::with_template(
+            "{spinner} train [{elapsed_precise}] {wide_bar} {human_pos}/{human_len} steps ({per_sec}, ETA {eta}) {msg}",
+        )
+        .expect("valid template"),
     );
 
     let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x7261_6e64);
@@ -284,9 +266,7 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
         for t in 0..t_len {
             let obs = venv.observations().clone();
             let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
-            let out = agent
-                .policy
-                .act(x.view(), ActMode::Stochastic { seed: rng.random() })?;
+            let out = agent.policy.act(x.view(), ActMode::Stochastic { seed: rng.random() })?;
             let step = venv.step(out.actions.view())?;
             env_steps += n as u64;
             let done_rows: Vec<usize> = (0..n).filter(|&i| step.done(i)).collect();
@@ -348,22 +328,13 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
         let mut batch = TensorDict::new()
             .with(rollout::INPUTS, stack(&inputs)?)
             .with(rollout::ACTIONS, stack(&actions)?)
-            .with(
-                rollout::LOG_PROBS,
-                Tensor::from_f32(&[t_len, n], log_probs)?,
-            )
+            .with(rollout::LOG_PROBS, Tensor::from_f32(&[t_len, n], log_probs)?)
             .with(rollout::VALUES, Tensor::from_f32(&[t_len, n], values)?)
             .with(rollout::REWARDS, Tensor::from_f32(&[t_len, n], rewards)?)
-            .with(
-                rollout::TERMINATED,
-                Tensor::from_u8(&[t_len, n], terminated)?,
-            )
+            .with(rollout::TERMINATED, Tensor::from_u8(&[t_len, n], terminated)?)
             .with(rollout::TRUNCATED, Tensor::from_u8(&[t_len, n], truncated)?)
             .with(rollout::NEXT_INPUTS, next_inputs.clone())
-            .with(
-                rollout::TRUNCATED_INDEX,
-                Tensor::from_i64(&[m], trunc_index)?,
-            );
+            .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[m], trunc_index)?);
         let trunc_tensor = if m == 0 {
             let mut shape = vec![0];
             shape.extend_from_slice(&next_inputs.shape()[1..]);
@@ -429,7 +400,8 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
             || iteration == iterations
         {
             agent.save(&dir.join("checkpoints"))?;
-            let trainer = serde_json::json!({"iteration": iteration, "env_steps": env_steps, "episodes": returns.total});
+            let trainer =
+                serde_json::json!({"iteration": iteration, "env_steps": env_steps, "episodes": returns.total});
             wm_core::write_atomic(
                 &dir.join("checkpoints").join("trainer.json"),
                 trainer.to_string().as_bytes(),

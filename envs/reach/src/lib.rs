@@ -17,10 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use wm_core::plugin::{Factory, Json, parse_config, resolve_config};
-use wm_core::{
-    DType, Env, EnvSpec, Error, Info, Result, Space, StaticPlugin, TensorView, TensorViewMut,
-    Transition,
-};
+use wm_core::{DType, Env, EnvSpec, Error, Info, Result, Space, StaticPlugin, TensorView, TensorViewMut, Transition};
 
 /// What the agent observes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -153,16 +150,12 @@ impl Reach {
         for py in 0..size {
             for px in 0..size {
                 let (cx, cy) = (px as f64 + 0.5, py as f64 + 0.5);
-                let cover = |x: f64, y: f64, r: f64| {
-                    (r - ((cx - x).powi(2) + (cy - y).powi(2)).sqrt() + 0.5).clamp(0.0, 1.0)
-                };
+                let cover =
+                    |x: f64, y: f64, r: f64| (r - ((cx - x).powi(2) + (cy - y).powi(2)).sqrt() + 0.5).clamp(0.0, 1.0);
                 let mut rgb = [30.0, 30.0, 40.0];
                 let g = cover(gx, gy, r_goal);
                 let a = cover(ax, ay, r_agent);
-                for (c, (gc, ac)) in
-                    rgb.iter_mut()
-                        .zip([(60.0, 230.0), (200.0, 40.0), (80.0, 40.0)])
-                {
+                for (c, (gc, ac)) in rgb.iter_mut().zip([(60.0, 230.0), (200.0, 40.0), (80.0, 40.0)]) {
                     *c = *c * (1.0 - g) + gc * g;
                     *c = *c * (1.0 - a) + ac * a;
                 }
@@ -200,24 +193,13 @@ impl Env for Reach {
         }
     }
 
-    fn reset(
-        &mut self,
-        seed: Option<u64>,
-        _options: &Info,
-        obs: TensorViewMut<'_>,
-    ) -> Result<Info> {
+    fn reset(&mut self, seed: Option<u64>, _options: &Info, obs: TensorViewMut<'_>) -> Result<Info> {
         if let Some(s) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(s);
         }
-        self.pos = [
-            self.rng.random_range(-0.9..0.9),
-            self.rng.random_range(-0.9..0.9),
-        ];
+        self.pos = [self.rng.random_range(-0.9..0.9), self.rng.random_range(-0.9..0.9)];
         loop {
-            self.goal = [
-                self.rng.random_range(-0.9..0.9),
-                self.rng.random_range(-0.9..0.9),
-            ];
+            self.goal = [self.rng.random_range(-0.9..0.9), self.rng.random_range(-0.9..0.9)];
             if self.distance() > 3.0 * self.cfg.goal_radius {
                 break;
             }
@@ -239,9 +221,7 @@ impl Env for Reach {
                 3 => [0.0, 1.0],
                 4 => [0.0, -1.0],
                 other => {
-                    return Err(Error::InvalidValue(format!(
-                        "action {other} is outside Discrete(5)"
-                    )));
+                    return Err(Error::InvalidValue(format!("action {other} is outside Discrete(5)")));
                 }
             }
         } else {
@@ -317,10 +297,7 @@ mod tests {
         let o = obs.as_f32().unwrap().to_vec();
         let start = env.distance();
         let seen = ((o[0] - o[2]).powi(2) + (o[1] - o[3]).powi(2)).sqrt() as f64;
-        assert!(
-            (seen - start).abs() < 1e-6,
-            "the observation shows the true positions"
-        );
+        assert!((seen - start).abs() < 1e-6, "the observation shows the true positions");
         let mut total = 0.0;
         for _ in 0..100 {
             let d = [env.goal[0] - env.pos[0], env.goal[1] - env.pos[1]];
@@ -339,9 +316,7 @@ mod tests {
 
     #[test]
     fn bad_config_names_the_key() {
-        let e = make(&serde_json::json!({"goal_radius": 2.0}))
-            .err()
-            .unwrap();
+        let e = make(&serde_json::json!({"goal_radius": 2.0})).err().unwrap();
         assert!(e.to_string().contains("goal_radius"), "{e}");
         let e = make(&serde_json::json!({"goal_radis": 0.2})).err().unwrap();
         assert!(e.to_string().contains("goal_radis"), "{e}");

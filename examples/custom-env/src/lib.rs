@@ -12,10 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 use wm_core::plugin::{Factory, Json, parse_config, resolve_config};
-use wm_core::{
-    DType, Env, EnvSpec, Error, Info, Result, Space, StaticPlugin, TensorView, TensorViewMut,
-    Transition,
-};
+use wm_core::{DType, Env, EnvSpec, Error, Info, Result, Space, StaticPlugin, TensorView, TensorViewMut, Transition};
 
 /// Config keys of `mountain-car` (all optional).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -59,12 +56,7 @@ impl Env for MountainCar {
     fn spec(&self) -> EnvSpec {
         EnvSpec {
             id: "mountain-car".into(),
-            observation_space: Space::box_per_element(
-                &[2],
-                DType::F32,
-                vec![-1.2, -0.07],
-                vec![0.6, 0.07],
-            ),
+            observation_space: Space::box_per_element(&[2], DType::F32, vec![-1.2, -0.07], vec![0.6, 0.07]),
             action_space: Space::discrete(3),
             render_size: Some([40, 60]),
             max_episode_steps: Some(self.cfg.max_steps),
@@ -73,12 +65,7 @@ impl Env for MountainCar {
         }
     }
 
-    fn reset(
-        &mut self,
-        seed: Option<u64>,
-        _options: &Info,
-        mut obs: TensorViewMut<'_>,
-    ) -> Result<Info> {
+    fn reset(&mut self, seed: Option<u64>, _options: &Info, mut obs: TensorViewMut<'_>) -> Result<Info> {
         if let Some(s) = seed {
             self.rng = s.wrapping_mul(0x9E3779B97F4A7C15) | 1;
         }
@@ -90,14 +77,11 @@ impl Env for MountainCar {
     }
 
     fn step(&mut self, action: TensorView<'_>, mut obs: TensorViewMut<'_>) -> Result<Transition> {
-        let a = action
-            .as_i64()
-            .ok_or_else(|| Error::Shape("actions are i64".into()))?[0];
+        let a = action.as_i64().ok_or_else(|| Error::Shape("actions are i64".into()))?[0];
         if !(0..3).contains(&a) {
             return Err(Error::InvalidValue(format!("action {a} is not 0, 1 or 2")));
         }
-        self.vel = (self.vel + (a - 1) as f64 * self.cfg.force - 0.0025 * (3.0 * self.pos).cos())
-            .clamp(-0.07, 0.07);
+        self.vel = (self.vel + (a - 1) as f64 * self.cfg.force - 0.0025 * (3.0 * self.pos).cos()).clamp(-0.07, 0.07);
         self.pos = (self.pos + self.vel).clamp(-1.2, 0.6);
         if self.pos <= -1.2 && self.vel < 0.0 {
             self.vel = 0.0;
@@ -114,9 +98,7 @@ impl Env for MountainCar {
     }
 
     fn render(&mut self, mut frame: TensorViewMut<'_>) -> Result<()> {
-        let px = frame
-            .as_u8_mut()
-            .ok_or_else(|| Error::Shape("frames are u8".into()))?;
+        let px = frame.as_u8_mut().ok_or_else(|| Error::Shape("frames are u8".into()))?;
         let (h, w) = (40usize, 60usize);
         let car_x = ((self.pos + 1.2) / 1.8 * (w - 1) as f64) as usize;
         for y in 0..h {

@@ -20,8 +20,8 @@ use wm_core::batch::rollout;
 use wm_core::plugin::{Factory, Json, parse_config, resolve_config};
 use wm_core::space::standard_normal;
 use wm_core::{
-    ActMode, ActOutput, Error, Metrics, Policy, PolicyContext, PolicySpec, Result, Space,
-    StaticPlugin, Tensor, TensorDict, TensorView,
+    ActMode, ActOutput, Error, Metrics, Policy, PolicyContext, PolicySpec, Result, Space, StaticPlugin, Tensor,
+    TensorDict, TensorView,
 };
 
 /// Config keys of `hill-climb` (all optional).
@@ -66,12 +66,7 @@ impl HillClimb {
         (0..self.outputs)
             .map(|o| {
                 let row = &self.state.weights[o * (self.inputs + 1)..(o + 1) * (self.inputs + 1)];
-                row[self.inputs]
-                    + row[..self.inputs]
-                        .iter()
-                        .zip(x)
-                        .map(|(w, v)| w * v)
-                        .sum::<f64>()
+                row[self.inputs] + row[..self.inputs].iter().zip(x).map(|(w, v)| w * v).sum::<f64>()
             })
             .collect()
     }
@@ -100,9 +95,7 @@ impl Policy for HillClimb {
         });
         let mut rows = Vec::with_capacity(b);
         for r in 0..b {
-            let x: Vec<f64> = (0..self.inputs)
-                .map(|i| inputs.get_f64(r * self.inputs + i))
-                .collect();
+            let x: Vec<f64> = (0..self.inputs).map(|i| inputs.get_f64(r * self.inputs + i)).collect();
             let z = self.logits(&x);
             let row = match &self.spec.action_space {
                 Space::Box(bx) => {
@@ -158,12 +151,7 @@ impl Policy for HillClimb {
 
     fn learn(&mut self, batch: &TensorDict) -> Result<Metrics> {
         let r = batch.get(rollout::REWARDS)?.view();
-        let score = r
-            .expect_f32("rewards")?
-            .iter()
-            .map(|&v| v as f64)
-            .sum::<f64>()
-            / r.numel().max(1) as f64;
+        let score = r.expect_f32("rewards")?.iter().map(|&v| v as f64).sum::<f64>() / r.numel().max(1) as f64;
         let s = &mut self.state;
         if s.best_score.is_none_or(|b| score > b) {
             s.best_score = Some(score);
@@ -187,14 +175,9 @@ impl Policy for HillClimb {
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let bytes = std::fs::read(path)
-            .map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
-        let s: State = serde_json::from_slice(&bytes).map_err(|e| {
-            Error::Io(format!(
-                "{} is not a hill-climb checkpoint: {e}",
-                path.display()
-            ))
-        })?;
+        let bytes = std::fs::read(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
+        let s: State = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::Io(format!("{} is not a hill-climb checkpoint: {e}", path.display())))?;
         if s.weights.len() != self.state.weights.len() {
             return Err(Error::Shape(format!(
                 "{} holds {} weights, this policy has {}",

@@ -23,8 +23,8 @@ use std::path::Path;
 use wm_core::batch::sequences;
 use wm_core::plugin::{Factory, Json, parse_config, resolve_config};
 use wm_core::{
-    DType, Error, Metrics, Mixture, Prediction, Result, Space, StaticPlugin, Tensor, TensorDict,
-    TensorView, WorldModel, WorldModelContext, WorldModelSpec,
+    DType, Error, Metrics, Mixture, Prediction, Result, Space, StaticPlugin, Tensor, TensorDict, TensorView,
+    WorldModel, WorldModelContext, WorldModelSpec,
 };
 
 /// Configuration (TOML section `[world_model]`).
@@ -173,12 +173,7 @@ impl LinearWorldModel {
     fn apply(&self, x: &[f64]) -> Vec<f64> {
         let outs = self.outs();
         (0..outs)
-            .map(|o| {
-                x.iter()
-                    .enumerate()
-                    .map(|(i, xi)| xi * self.w[i * outs + o])
-                    .sum()
-            })
+            .map(|o| x.iter().enumerate().map(|(i, xi)| xi * self.w[i * outs + o]).sum())
             .collect()
     }
 
@@ -266,12 +261,7 @@ impl WorldModel for LinearWorldModel {
         Ok(Tensor::zeros(DType::F32, &[batch, self.a]))
     }
 
-    fn predict(
-        &mut self,
-        state: TensorView<'_>,
-        z: TensorView<'_>,
-        action: TensorView<'_>,
-    ) -> Result<Prediction> {
+    fn predict(&mut self, state: TensorView<'_>, z: TensorView<'_>, action: TensorView<'_>) -> Result<Prediction> {
         let b = self.rows("latents", z, self.l)?;
         let bs = self.rows("state", state, self.a)?;
         if bs != b || action.shape().first() != Some(&b) {
@@ -313,10 +303,7 @@ impl WorldModel for LinearWorldModel {
         let l = self.l;
         let mut out = Vec::with_capacity(b * 2 * l);
         for r in 0..b {
-            let flat: Vec<f64> = st[r * self.a..(r + 1) * self.a]
-                .iter()
-                .map(|&v| v as f64)
-                .collect();
+            let flat: Vec<f64> = st[r * self.a..(r + 1) * self.a].iter().map(|&v| v as f64).collect();
             let y = self.apply(&self.x_row(&zs[r * l..(r + 1) * l], &flat));
             out.extend_from_slice(&zs[r * l..(r + 1) * l]);
             out.extend(y[..l].iter().map(|&v| v as f32));
@@ -332,9 +319,7 @@ impl WorldModel for LinearWorldModel {
         let (bsz, t) = match rewards.shape() {
             [b, t] => (*b, *t),
             s => {
-                return Err(Error::Shape(format!(
-                    "rewards of shape {s:?}, expected [B, T]"
-                )));
+                return Err(Error::Shape(format!("rewards of shape {s:?}, expected [B, T]")));
             }
         };
         if obs.numel() != bsz * (t + 1) * self.l {
@@ -358,10 +343,7 @@ impl WorldModel for LinearWorldModel {
                 let mut flat = Vec::with_capacity(self.a);
                 self.action_row(seq.row(k)?, &mut flat)?;
                 let x = self.x_row(&o[base..base + l], &flat);
-                let mut y: Vec<f64> = o[base + l..base + 2 * l]
-                    .iter()
-                    .map(|&v| v as f64)
-                    .collect();
+                let mut y: Vec<f64> = o[base + l..base + 2 * l].iter().map(|&v| v as f64).collect();
                 y.push(r[s * t + k] as f64);
                 y.push(dn.get_f64(s * t + k));
                 let pred = self.apply(&x);
@@ -386,10 +368,7 @@ impl WorldModel for LinearWorldModel {
         }
         self.refit()?;
         Ok(Metrics::from([
-            (
-                "latent_mse_before_fit".to_string(),
-                sq_err / (n.max(1) * l) as f64,
-            ),
+            ("latent_mse_before_fit".to_string(), sq_err / (n.max(1) * l) as f64),
             ("transitions_seen".to_string(), self.count),
         ]))
     }
@@ -409,8 +388,8 @@ impl WorldModel for LinearWorldModel {
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let bytes = std::fs::read(path)
-            .map_err(|e| Error::Io(format!("cannot read checkpoint {}: {e}", path.display())))?;
+        let bytes =
+            std::fs::read(path).map_err(|e| Error::Io(format!("cannot read checkpoint {}: {e}", path.display())))?;
         let s: Saved = serde_json::from_slice(&bytes).map_err(|e| {
             Error::Io(format!(
                 "{} is not a linear world-model checkpoint ({e})",
@@ -446,10 +425,7 @@ impl WorldModel for LinearWorldModel {
 }
 
 fn make(config: &Json, context: &WorldModelContext) -> Result<Box<dyn WorldModel>> {
-    Ok(Box::new(LinearWorldModel::new(
-        parse_config(config)?,
-        context,
-    )?))
+    Ok(Box::new(LinearWorldModel::new(parse_config(config)?, context)?))
 }
 
 /// The plugins of this crate: the `linear` world model.
@@ -507,29 +483,17 @@ mod tests {
             obs.extend_from_slice(&z);
         }
         let batch = TensorDict::new()
-            .with(
-                sequences::OBS,
-                Tensor::from_f32(&[b, t + 1, 2], obs).unwrap(),
-            )
-            .with(
-                sequences::ACTIONS,
-                Tensor::from_f32(&[b, t, 1], acts).unwrap(),
-            )
+            .with(sequences::OBS, Tensor::from_f32(&[b, t + 1, 2], obs).unwrap())
+            .with(sequences::ACTIONS, Tensor::from_f32(&[b, t, 1], acts).unwrap())
             .with(sequences::REWARDS, Tensor::from_f32(&[b, t], rew).unwrap())
-            .with(
-                sequences::DONES,
-                Tensor::from_u8(&[b, t], vec![0; b * t]).unwrap(),
-            );
+            .with(sequences::DONES, Tensor::from_u8(&[b, t], vec![0; b * t]).unwrap());
         m.train(&batch).unwrap();
         let z = Tensor::from_f32(&[1, 2], vec![0.2, 4.0]).unwrap();
         let s = m.initial_state(1).unwrap();
         let a = Tensor::from_f32(&[1, 1], vec![0.3]).unwrap();
         let p = m.predict(s.view(), z.view(), a.view()).unwrap();
         let mu = p.mixture.means.as_f32().unwrap();
-        assert!(
-            (mu[0] - 0.5).abs() < 1e-3 && (mu[1] - 2.0).abs() < 1e-3,
-            "{mu:?}"
-        );
+        assert!((mu[0] - 0.5).abs() < 1e-3 && (mu[1] - 2.0).abs() < 1e-3, "{mu:?}");
         assert!((p.reward[0] - 0.2).abs() < 1e-3, "{:?}", p.reward);
     }
 

@@ -12,8 +12,8 @@ use std::path::Path;
 use wm_core::batch::rollout;
 use wm_core::plugin::{Factory, Json, no_config};
 use wm_core::{
-    ActMode, ActOutput, Error, Metrics, Policy, PolicyContext, PolicySpec, Result, Space,
-    StaticPlugin, Tensor, TensorDict, TensorView,
+    ActMode, ActOutput, Error, Metrics, Policy, PolicyContext, PolicySpec, Result, Space, StaticPlugin, Tensor,
+    TensorDict, TensorView,
 };
 
 /// The random policy.
@@ -81,30 +81,19 @@ impl RandomPolicy {
                 let mut t = self.spec.action_space.zeros();
                 match t.dtype() {
                     wm_core::DType::F32 => {
-                        t = Tensor::from_f32(&b.shape, (0..n).map(|i| mid(i) as f32).collect())
-                            .expect("shape")
+                        t = Tensor::from_f32(&b.shape, (0..n).map(|i| mid(i) as f32).collect()).expect("shape")
                     }
                     wm_core::DType::U8 => {
-                        t = Tensor::from_u8(
-                            &b.shape,
-                            (0..n).map(|i| mid(i).floor() as u8).collect(),
-                        )
-                        .expect("shape")
+                        t = Tensor::from_u8(&b.shape, (0..n).map(|i| mid(i).floor() as u8).collect()).expect("shape")
                     }
                     wm_core::DType::I64 => {
-                        t = Tensor::from_i64(
-                            &b.shape,
-                            (0..n).map(|i| mid(i).floor() as i64).collect(),
-                        )
-                        .expect("shape")
+                        t = Tensor::from_i64(&b.shape, (0..n).map(|i| mid(i).floor() as i64).collect()).expect("shape")
                     }
                 }
                 t
             }
             Space::Discrete { start, .. } => Tensor::scalar_i64(*start),
-            Space::MultiDiscrete { nvec } => {
-                Tensor::from_i64(&[nvec.len()], vec![0; nvec.len()]).expect("shape")
-            }
+            Space::MultiDiscrete { nvec } => Tensor::from_i64(&[nvec.len()], vec![0; nvec.len()]).expect("shape"),
         }
     }
 }
@@ -129,9 +118,7 @@ impl Policy for RandomPolicy {
             ActMode::Deterministic => (0..b).map(|_| self.centre()).collect(),
             ActMode::Stochastic { seed } => {
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                (0..b)
-                    .map(|_| self.spec.action_space.sample(&mut rng))
-                    .collect()
+                (0..b).map(|_| self.spec.action_space.sample(&mut rng)).collect()
             }
         };
         let views: Vec<_> = rows.iter().map(|t| t.view()).collect();
@@ -178,14 +165,10 @@ impl Policy for RandomPolicy {
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let bytes = std::fs::read(path)
-            .map_err(|e| Error::Io(format!("cannot read checkpoint {}: {e}", path.display())))?;
-        let s: Saved = serde_json::from_slice(&bytes).map_err(|e| {
-            Error::Io(format!(
-                "{} is not a random-policy checkpoint ({e})",
-                path.display()
-            ))
-        })?;
+        let bytes =
+            std::fs::read(path).map_err(|e| Error::Io(format!("cannot read checkpoint {}: {e}", path.display())))?;
+        let s: Saved = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::Io(format!("{} is not a random-policy checkpoint ({e})", path.display())))?;
         if s.format != FORMAT {
             return Err(Error::Io(format!(
                 "{} has format {:?}, expected {FORMAT:?}",
@@ -249,10 +232,7 @@ mod tests {
         let path = dir.path().join("ckpt.json");
         std::fs::write(&path, b"{ not json").unwrap();
         let e = p.load(&path).unwrap_err();
-        assert!(
-            e.to_string().contains("not a random-policy checkpoint"),
-            "{e}"
-        );
+        assert!(e.to_string().contains("not a random-policy checkpoint"), "{e}");
         assert_eq!(p.samples_seen, 7);
     }
 }

@@ -15,10 +15,7 @@
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU64, Ordering};
 use wm_core::plugin::{Factory, Json, parse_config, resolve_config};
-use wm_core::{
-    DType, Env, EnvSpec, Error, Info, Result, Space, StaticPlugin, TensorView, TensorViewMut,
-    Transition,
-};
+use wm_core::{DType, Env, EnvSpec, Error, Info, Result, Space, StaticPlugin, TensorView, TensorViewMut, Transition};
 
 /// How a walker is broken.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -72,12 +69,7 @@ impl Env for Walker {
         }
     }
 
-    fn reset(
-        &mut self,
-        seed: Option<u64>,
-        _options: &Info,
-        mut obs: TensorViewMut<'_>,
-    ) -> Result<Info> {
+    fn reset(&mut self, seed: Option<u64>, _options: &Info, mut obs: TensorViewMut<'_>) -> Result<Info> {
         if let Some(s) = seed {
             self.seed = s;
         }
@@ -101,9 +93,7 @@ impl Env for Walker {
             Fault::PanicStep if self.steps == 3 => panic!("walker exploded at step 3"),
             Fault::NanReward if self.steps == 5 => reward = f64::NAN,
             Fault::WrongShape => obs.write_f32(&[self.x, t, 0.0])?,
-            Fault::StaleBuffer => {
-                obs.as_f32_mut().ok_or_else(|| Error::Shape("f32".into()))?[0] = self.x
-            }
+            Fault::StaleBuffer => obs.as_f32_mut().ok_or_else(|| Error::Shape("f32".into()))?[0] = self.x,
             Fault::Nondeterministic => {
                 let g = GLOBAL.fetch_add(1, Ordering::Relaxed) as f32;
                 obs.write_f32(&[self.x, t + (g % 7.0) * 1e-3])?;
@@ -153,19 +143,12 @@ pub struct StrictConfig {
 fn strict(config: &Json) -> Result<Box<dyn Env>> {
     let c: StrictConfig = parse_config(config)?;
     if !(1..=10).contains(&c.size) {
-        return Err(Error::config(
-            "size",
-            format!("{} is outside 1..=10", c.size),
-        ));
+        return Err(Error::config("size", format!("{} is outside 1..=10", c.size)));
     }
     make_with(Fault::None)
 }
 
-const fn env(
-    name: &'static str,
-    description: &'static str,
-    f: fn(&Json) -> Result<Box<dyn Env>>,
-) -> StaticPlugin {
+const fn env(name: &'static str, description: &'static str, f: fn(&Json) -> Result<Box<dyn Env>>) -> StaticPlugin {
     StaticPlugin {
         name,
         version: "0.0.1",
