@@ -250,7 +250,7 @@ impl Registry {
     /// as the config key `id`. A config that already has another `id` is an error.
     pub fn lookup(&self, kind: PluginKind, name: &str, config: &Json) -> Result<(&Entry, Json)> {
         let e = self.find(kind, name)?;
-        if e.name == name || !e.name.ends_with(':') {
+        if !e.name.ends_with(':') {
             return Ok((e, config.clone()));
         }
         let id = &name[e.name.len()..];
