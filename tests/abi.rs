@@ -30,6 +30,10 @@ fn header_layout_matches_rust() {
             "wmrun_world_model_vtable.destroy",
             offset_of!(WmWorldModelVTable, destroy),
         ),
+        (
+            "wmrun_world_model_vtable.evaluate",
+            offset_of!(WmWorldModelVTable, evaluate),
+        ),
         ("wmrun_plugin_desc size", size_of::<WmPluginDesc>()),
         ("wmrun_plugin_desc.kind", offset_of!(WmPluginDesc, kind)),
         ("wmrun_plugin_desc.name", offset_of!(WmPluginDesc, name)),

@@ -204,3 +204,107 @@ fn a_missing_plugin_file_is_a_clear_error() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no such file"));
 }
+
+#[test]
+fn collect_then_train_wm_writes_checkpoint_metrics_and_pictures() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let d = data.to_str().unwrap();
+    let out = run_ok(&[
+        "collect",
+        "--env",
+        "reach",
+        "--episodes",
+        "6",
+        "--chunk-episodes",
+        "3",
+        "--out",
+        d,
+        "--set",
+        "env.observation=pixels",
+        "--set",
+        "env.pixel_size=64",
+        "--set",
+        "env.max_steps=12",
+    ]);
+    assert!(
+        out.contains("wrote 6 episodes") && out.contains("2 chunk files"),
+        "{out}"
+    );
+    // Appending adds chunks; a chunk cut short is refused by name while the others still load.
+    run_ok(&[
+        "collect",
+        "--env",
+        "reach",
+        "--episodes",
+        "2",
+        "--chunk-episodes",
+        "2",
+        "--out",
+        d,
+        "--seed",
+        "1",
+        "--set",
+        "env.observation=pixels",
+        "--set",
+        "env.pixel_size=64",
+        "--set",
+        "env.max_steps=12",
+    ]);
+    assert_eq!(wm_core::dataset::chunk_paths(&data).unwrap().len(), 3);
+
+    let run = dir.path().join("wm");
+    let out = run_ok(&[
+        "train-wm",
+        "--data",
+        d,
+        "--out",
+        run.to_str().unwrap(),
+        "--seq-len",
+        "4",
+        "--batch",
+        "4",
+        "--vae-epochs",
+        "2",
+        "--rnn-epochs",
+        "2",
+        "--set",
+        "latent_dim=4",
+        "--set",
+        "hidden=16",
+        "--set",
+        "vae_batch=8",
+    ]);
+    assert!(out.contains("best held-out loss"), "{out}");
+    let lines = std::fs::read_to_string(run.join("train_wm.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 4, "{lines}");
+    assert!(lines.contains("\"phase\":\"representation\"") && lines.contains("\"phase\":\"dynamics\""));
+    assert!(
+        std::fs::read(run.join("reconstructions.png"))
+            .unwrap()
+            .starts_with(b"\x89PNG")
+    );
+    assert!(std::fs::read(run.join("dream.gif")).unwrap().starts_with(b"GIF89a"));
+    assert!(run.join("world_model.ckpt").exists());
+
+    let last = wm_core::dataset::chunk_paths(&data).unwrap().pop().unwrap();
+    let bytes = std::fs::read(&last).unwrap();
+    std::fs::write(&last, &bytes[..bytes.len() / 2]).unwrap();
+    let res = wmrun()
+        .args([
+            "train-wm",
+            "--data",
+            d,
+            "--out",
+            dir.path().join("wm2").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(res.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains(last.file_name().unwrap().to_str().unwrap()) && err.contains("truncated"),
+        "{err}"
+    );
+    assert!(wm_core::dataset::read_chunk(&wm_core::dataset::chunk_paths(&data).unwrap()[0]).is_ok());
+}

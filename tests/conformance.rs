@@ -4,13 +4,20 @@
 mod common;
 
 use common::{cdylib, compile_c_plugin};
-use wm_core::check::{EnvCheckOptions, check_env, check_policy, check_world_model, default_spaces};
+use wm_core::check::{
+    EnvCheckOptions, check_env, check_policy, check_world_model, default_spaces, default_world_model_spaces,
+};
 use wm_core::plugin::Json;
 use wm_core::{EnvExt, PluginKind, PolicyContext, Tensor, WorldModelContext};
 use wmrun::registry::{Entry, Registry};
 
+/// Runs the suite on `e`. Family plugins (`gym:`) need a member name and are checked by
+/// their own crates' tests.
 fn check_entry(e: &Entry, spaces: &[(wm_core::Space, wm_core::Space)]) -> Vec<String> {
     let mut failures = Vec::new();
+    if e.name.ends_with(':') {
+        return failures;
+    }
     let mut reports = Vec::new();
     match e.kind {
         PluginKind::Env => reports.push(check_env(
@@ -29,7 +36,7 @@ fn check_entry(e: &Entry, spaces: &[(wm_core::Space, wm_core::Space)]) -> Vec<St
             }
         }
         PluginKind::WorldModel => {
-            for (o, a) in spaces {
+            for (o, a) in &default_world_model_spaces() {
                 let ctx = WorldModelContext {
                     observation_space: o.clone(),
                     action_space: a.clone(),
@@ -40,6 +47,9 @@ fn check_entry(e: &Entry, spaces: &[(wm_core::Space, wm_core::Space)]) -> Vec<St
                 }));
             }
         }
+    }
+    if !reports.is_empty() && reports.iter().all(|r| r.unsupported()) {
+        failures.push(format!("{} ({}) supports none of the spaces tried", e.name, e.origin));
     }
     for r in reports {
         if !r.passed() {
@@ -64,7 +74,17 @@ fn every_builtin_plugin_passes_statically() {
 #[test]
 fn every_builtin_plugin_passes_from_its_cdylib() {
     let mut r = Registry::default();
-    for lib in ["wm_env_reach_cdylib", "wm_policy_random_cdylib", "wm_linear_wm_cdylib"] {
+    let mut libs = vec![
+        "wm_env_reach_cdylib",
+        "wm_env_carracing_cdylib",
+        "wm_policy_random_cdylib",
+        "wm_linear_wm_cdylib",
+        "wm_vae_mdnrnn_cdylib",
+    ];
+    if cfg!(feature = "python") {
+        libs.push("wm_env_gym_cdylib");
+    }
+    for lib in libs {
         r.load_library(&cdylib(lib)).unwrap();
     }
     let builtin_names: Vec<(PluginKind, String)> = Registry::builtin()

@@ -101,4 +101,26 @@ pub mod sequences {
     pub const REWARDS: &str = "rewards";
     /// `[B, T]` u8 (0/1): the episode terminated after this step.
     pub const DONES: &str = "dones";
+    /// Optional `u8 [1]`: which part of the model to update. [`PHASE_ALL`] when absent.
+    pub const PHASE: &str = "phase";
+    /// Update every part (representation and dynamics).
+    pub const PHASE_ALL: u8 = 0;
+    /// Update the representation only (a VAE).
+    pub const PHASE_REPRESENTATION: u8 = 1;
+    /// Update the dynamics only (an LSTM over the representation's latents).
+    pub const PHASE_DYNAMICS: u8 = 2;
+
+    /// The phase of a batch ([`PHASE_ALL`] when it has no `phase` tensor).
+    pub fn phase(batch: &crate::TensorDict) -> crate::Result<u8> {
+        match batch.get_opt(PHASE) {
+            None => Ok(PHASE_ALL),
+            Some(t) => match t.as_u8() {
+                Some([p]) if *p <= PHASE_DYNAMICS => Ok(*p),
+                _ => Err(crate::Error::Shape(format!(
+                    "`phase` must be u8 [1] holding 0, 1 or 2, got {:?}",
+                    t
+                ))),
+            },
+        }
+    }
 }

@@ -424,6 +424,27 @@ pub fn default_spaces() -> Vec<(Space, Space)> {
     ]
 }
 
+/// Spaces used to check a world model when no env is given: vector observations (for models
+/// such as `linear`) and 64x64 RGB frames (for pixel models such as `vae-mdnrnn`), each with a
+/// Box and a Discrete action space. A model refuses the ones it does not support with
+/// `Error::Unsupported`, which the suite reports as skipped.
+pub fn default_world_model_spaces() -> Vec<(Space, Space)> {
+    let pixels = Space::uniform_box(&[64, 64, 3], DType::U8, 0.0, 255.0);
+    let mut v = default_spaces();
+    v.push((pixels.clone(), Space::uniform_box(&[3], DType::F32, -1.0, 1.0)));
+    v.push((pixels, Space::discrete(5)));
+    v
+}
+
+impl CheckReport {
+    /// True when nothing was checked because the plugin refused the spaces as unsupported.
+    pub fn unsupported(&self) -> bool {
+        self.results.len() == 1
+            && matches!(&self.results[0].outcome, Outcome::Skip(_))
+            && self.results[0].name == "create"
+    }
+}
+
 fn temp_path(tag: &str) -> std::path::PathBuf {
     static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -444,6 +465,10 @@ pub fn check_policy(
         Ok(p) => {
             report.pass("create");
             p
+        }
+        Err(Error::Unsupported(m)) => {
+            report.record("create", Outcome::Skip(format!("unsupported spaces: {m}")));
+            return report;
         }
         Err(e) => {
             report.fail("create", format!("could not create the policy: {e}"));
@@ -485,16 +510,25 @@ pub fn check_policy(
     });
     report.record_result("actions lie in the action space", r);
 
+    // Two fresh instances given the same calls must answer the same (a policy may keep state
+    // between calls, like a recurrent or a Brownian one, so one instance is not asked twice).
     let r = (|| {
-        let a = act(&mut policy, ActMode::Deterministic)?;
-        let b2 = act(&mut policy, ActMode::Deterministic)?;
-        if let Some(d) = a.actions.view().first_difference(b2.actions.view()) {
-            return Err(Error::other(format!("two deterministic calls differ at {d}")));
-        }
-        let s1 = act(&mut policy, ActMode::Stochastic { seed: 42 })?;
-        let s2 = act(&mut policy, ActMode::Stochastic { seed: 42 })?;
-        if let Some(d) = s1.actions.view().first_difference(s2.actions.view()) {
-            return Err(Error::other(format!("two stochastic calls with seed 42 differ at {d}")));
+        let mut p1 = catch(&mut *make)?;
+        let mut p2 = catch(&mut *make)?;
+        let calls = [
+            ActMode::Deterministic,
+            ActMode::Stochastic { seed: 42 },
+            ActMode::Stochastic { seed: 43 },
+            ActMode::Deterministic,
+        ];
+        for (k, mode) in calls.into_iter().enumerate() {
+            let a = act(&mut p1, mode)?;
+            let b2 = act(&mut p2, mode)?;
+            if let Some(d) = a.actions.view().first_difference(b2.actions.view()) {
+                return Err(Error::other(format!(
+                    "call {k} ({mode:?}) on two fresh instances differs at {d}"
+                )));
+            }
         }
         Ok(())
     })();
@@ -590,6 +624,10 @@ pub fn check_world_model(
         Ok(w) => {
             report.pass("create");
             w
+        }
+        Err(Error::Unsupported(m)) => {
+            report.record("create", Outcome::Skip(format!("unsupported spaces: {m}")));
+            return report;
         }
         Err(e) => {
             report.fail("create", format!("could not create the world model: {e}"));

@@ -11,11 +11,13 @@
 //! - [`policy`], [`world_model`]: the learner and model interfaces.
 //! - [`plugin`]: plugin descriptors and config parsing with key-naming errors.
 //! - [`check`]: the conformance suite behind `wmrun check`.
+//! - [`dataset`]: rollout datasets on disk (atomic, appendable chunk files).
 
 #![warn(missing_docs)]
 
 pub mod batch;
 pub mod check;
+pub mod dataset;
 pub mod env;
 pub mod error;
 pub mod plugin;

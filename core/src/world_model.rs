@@ -200,8 +200,18 @@ pub trait WorldModel: Send {
         prediction.mixture.sample_seeded(seed, temperature)
     }
 
-    /// One round of training on sequences (names and shapes in [`crate::batch::sequences`]).
+    /// One round of training on sequences (names and shapes in [`crate::batch::sequences`];
+    /// the optional `phase` selects the part to update).
     fn train(&mut self, batch: &TensorDict) -> Result<Metrics>;
+
+    /// The losses `train` would report on `batch`, without updating anything (held-out
+    /// evaluation). Metrics use the same names as `train`'s.
+    fn evaluate(&mut self, batch: &TensorDict) -> Result<Metrics> {
+        let _ = batch;
+        Err(Error::Unsupported(
+            "this world model does not evaluate held-out data".into(),
+        ))
+    }
 
     /// Saves weights and optimiser state atomically (temporary file, then rename).
     fn save(&self, path: &Path) -> Result<()>;

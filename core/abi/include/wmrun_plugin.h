@@ -131,7 +131,7 @@ typedef struct wmrun_policy_vtable {
     void (*destroy)(void *inst);
 } wmrun_policy_vtable;
 
-/* World-model functions. decode, sample, train, save and load may be NULL. */
+/* World-model functions. decode, sample, train, save, load and evaluate may be NULL. */
 typedef struct wmrun_world_model_vtable {
     size_t struct_size;
     int32_t (*spec)(void *inst, const wmrun_sink *out, const wmrun_sink *err);
@@ -152,9 +152,12 @@ typedef struct wmrun_world_model_vtable {
                       const wmrun_tensor_sink *out, const wmrun_sink *err);
     int32_t (*train)(void *inst, const wmrun_named_tensor *batch, size_t n, const wmrun_sink *metrics,
                      const wmrun_sink *err);
-    int32_t (*save)(void *inst, wmrun_bytes path, const wmrun_sink *err);
+        int32_t (*save)(void *inst, wmrun_bytes path, const wmrun_sink *err);
     int32_t (*load)(void *inst, wmrun_bytes path, const wmrun_sink *err);
     void (*destroy)(void *inst);
+    /* Like train without updating anything: held-out metrics JSON (may be NULL). */
+    int32_t (*evaluate)(void *inst, const wmrun_named_tensor *batch, size_t n, const wmrun_sink *metrics,
+                        const wmrun_sink *err);
 } wmrun_world_model_vtable;
 
 /* One plugin of a library. */

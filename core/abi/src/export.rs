@@ -349,6 +349,20 @@ unsafe extern "C" fn wm_train(
     }
 }
 
+unsafe extern "C" fn wm_evaluate(
+    inst: *mut c_void,
+    batch: *const WmNamedTensor,
+    n: usize,
+    metrics: *const WmSink,
+    err: *const WmSink,
+) -> i32 {
+    unsafe {
+        call(inst, err, |w: &mut WmObj| {
+            write_json(metrics, &w.evaluate(&dict_from_ffi(batch, n)?)?)
+        })
+    }
+}
+
 unsafe extern "C" fn wm_save(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32 {
     unsafe { call(inst, err, |w: &mut WmObj| w.save(&path_arg(path)?)) }
 }
@@ -374,6 +388,7 @@ static WM_VTABLE: WmWorldModelVTable = WmWorldModelVTable {
     save: Some(wm_save),
     load: Some(wm_load),
     destroy: Some(wm_destroy),
+    evaluate: Some(wm_evaluate),
 };
 
 // ---- descriptors ------------------------------------------------------------------------

@@ -275,6 +275,16 @@ pub struct WmWorldModelVTable {
     pub load: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
     /// Frees the instance.
     pub destroy: Option<unsafe extern "C" fn(inst: *mut c_void)>,
+    /// Like `train` without updating: writes the held-out metrics JSON (may be null).
+    pub evaluate: Option<
+        unsafe extern "C" fn(
+            inst: *mut c_void,
+            batch: *const WmNamedTensor,
+            n: usize,
+            metrics: *const WmSink,
+            err: *const WmSink,
+        ) -> i32,
+    >,
 }
 
 /// One plugin of a library.

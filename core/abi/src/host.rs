@@ -647,6 +647,16 @@ impl WorldModel for DynWorldModel {
         metrics_from(&out, &self.name)
     }
 
+    fn evaluate(&mut self, batch: &TensorDict) -> Result<Metrics> {
+        let f = self.vt.evaluate.ok_or_else(|| unsupported(&self.name, "evaluate"))?;
+        let named = ffi_named(batch);
+        let mut out = Vec::new();
+        let sink = vec_sink(&mut out);
+        let inst = self.inst;
+        self.call(|err| unsafe { f(inst, named.as_ptr(), named.len(), &sink, err) })?;
+        metrics_from(&out, &self.name)
+    }
+
     fn save(&self, path: &Path) -> Result<()> {
         let f = self.vt.save.ok_or_else(|| unsupported(&self.name, "save"))?;
         let p = path_bytes(path)?;

@@ -8,8 +8,11 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod collect;
 pub mod config;
 pub mod curve;
 pub mod eval;
+pub mod pictures;
 pub mod registry;
 pub mod train;
+pub mod train_wm;

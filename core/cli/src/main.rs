@@ -3,7 +3,9 @@
 use clap::{Args, Parser, Subcommand};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use wm_core::check::{EnvCheckOptions, check_env, check_policy, check_world_model, default_spaces};
+use wm_core::check::{
+    EnvCheckOptions, check_env, check_policy, check_world_model, default_spaces, default_world_model_spaces,
+};
 use wm_core::plugin::Json;
 use wm_core::{Error, PluginKind, PolicyContext, Result, WorldModelContext};
 use wmrun::config::{Overrides, RunConfig, parse_value, set_dotted};
@@ -39,6 +41,79 @@ enum Command {
     Config(TrainArgs),
     /// Measure env steps per second on one thread and on a vector env.
     Bench(BenchArgs),
+    /// Record rollouts of an env under a policy (default `brownian`) into a dataset directory.
+    Collect(CollectArgs),
+    /// Train a world model on a dataset: the VAE, then the LSTM, with held-out early stopping.
+    #[command(name = "train-wm")]
+    TrainWm(TrainWmArgs),
+}
+
+#[derive(Args, Debug)]
+struct TrainWmArgs {
+    /// The dataset directory (from `wmrun collect`).
+    #[arg(long, value_name = "DIR")]
+    data: PathBuf,
+    /// The world-model plugin.
+    #[arg(long = "world-model", default_value = "vae-mdnrnn")]
+    world_model: String,
+    /// The run directory to write.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// A config key of the world model, `KEY=VALUE` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Seed of initialisation and batch order.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Steps per training sequence.
+    #[arg(long, default_value_t = 32)]
+    seq_len: usize,
+    /// Sequences per batch.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Most epochs of the VAE phase.
+    #[arg(long, default_value_t = 10)]
+    vae_epochs: usize,
+    /// Most epochs of the LSTM phase.
+    #[arg(long, default_value_t = 20)]
+    rnn_epochs: usize,
+    /// Epochs without held-out improvement before a phase stops.
+    #[arg(long, default_value_t = 3)]
+    patience: usize,
+    /// Continue the run in --out from its saved state.
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(Args, Debug)]
+struct CollectArgs {
+    /// The env plugin.
+    #[arg(long)]
+    env: String,
+    /// The policy plugin that acts.
+    #[arg(long, default_value = "brownian")]
+    policy: String,
+    /// Episodes to record.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// The dataset directory (new chunks are appended to what is there).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Parallel envs.
+    #[arg(long, default_value_t = 4)]
+    num_envs: usize,
+    /// Threads stepping the envs.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Seed of the envs and the policy.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Episodes per chunk file.
+    #[arg(long, default_value_t = 8)]
+    chunk_episodes: usize,
+    /// A config key, `env.KEY=VALUE` or `policy.KEY=VALUE` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
 }
 
 #[derive(Args, Debug)]
@@ -215,12 +290,77 @@ fn run(cli: Cli) -> Result<ExitCode> {
             print!("{}", config.to_toml()?);
             Ok(ExitCode::SUCCESS)
         }
+        Some(Command::Collect(a)) => {
+            let all = plugin_config(&a.sets)?;
+            let section = |k: &str| all.get(k).cloned().unwrap_or(Json::Null);
+            if let Some(k) = all
+                .as_object()
+                .and_then(|m| m.keys().find(|k| *k != "env" && *k != "policy"))
+            {
+                return Err(Error::config(
+                    k.as_str(),
+                    "collect --set keys start with env. or policy.",
+                ));
+            }
+            let opts = wmrun::collect::CollectOptions {
+                env: a.env,
+                env_config: section("env"),
+                policy: a.policy,
+                policy_config: section("policy"),
+                episodes: a.episodes,
+                num_envs: a.num_envs,
+                threads: a.threads,
+                seed: a.seed,
+                chunk_episodes: a.chunk_episodes,
+                out: a.out.clone(),
+                progress: true,
+            };
+            let s = wmrun::collect::collect(&registry()?, &opts)?;
+            println!(
+                "wrote {} episodes ({} steps, mean return {:.3}) in {} chunk files to {}",
+                s.episodes,
+                s.steps,
+                s.mean_return,
+                s.chunks.len(),
+                a.out.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::TrainWm(a)) => {
+            let opts = wmrun::train_wm::TrainWmOptions {
+                data: a.data,
+                world_model: a.world_model,
+                config: plugin_config(&a.sets)?,
+                out: a.out.clone(),
+                seed: a.seed,
+                seq_len: a.seq_len,
+                batch: a.batch,
+                vae_epochs: a.vae_epochs,
+                rnn_epochs: a.rnn_epochs,
+                patience: a.patience,
+                resume: a.resume,
+                progress: true,
+            };
+            let s = wmrun::train_wm::train_wm(&registry()?, &opts)?;
+            let f = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{x:.4}"));
+            println!(
+                "best held-out loss: representation {}, dynamics {}",
+                f(s.vae_heldout),
+                f(s.rnn_heldout)
+            );
+            for p in s.files.iter().filter(|p| p.exists()) {
+                println!("wrote {}", p.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Bench(a)) => {
             let config = plugin_config(&a.sets)?;
             let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
             let threads: Vec<usize> = (1..=cores).collect();
-            let rows = wmrun::bench::bench_env(&registry()?, &a.env, &config, a.steps, a.num_envs, &threads)?;
+            let reg = registry()?;
+            let rows = wmrun::bench::bench_env(&reg, &a.env, &config, a.steps, a.num_envs, &threads)?;
             println!("env `{}` ({} cores available)", a.env, cores);
+            let pixel_us = 1e6 / rows[0].steps_per_sec;
             println!("{:<22} {:>14} {:>12}", "configuration", "steps/s", "us/step");
             for r in rows {
                 println!(
@@ -228,6 +368,25 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     r.label,
                     r.steps_per_sec,
                     1e6 / r.steps_per_sec
+                );
+            }
+            // Envs with a cheap `observation = "vector"` mode (carracing, reach) also get the
+            // split of a step into rendering the observation and the rest (physics, rewards).
+            let mut vector = config.as_object().cloned().unwrap_or_default();
+            let renders = vector.get("observation").is_none_or(|v| v != "vector");
+            vector.insert("observation".into(), Json::from("vector"));
+            let vector = Json::Object(vector);
+            let accepts = reg
+                .lookup(PluginKind::Env, &a.env, &vector)
+                .and_then(|(e, c)| e.resolve_config(&c))
+                .is_ok();
+            if renders && accepts {
+                let v = wmrun::bench::bench_env(&reg, &a.env, &vector, a.steps, a.num_envs, &[])?;
+                let rest_us = 1e6 / v[0].steps_per_sec;
+                println!(
+                    "breakdown of a 1-thread step: {:.2} us physics and the rest (observation=vector), {:.2} us drawing the observation",
+                    rest_us,
+                    (pixel_us - rest_us).max(0.0)
                 );
             }
             Ok(ExitCode::SUCCESS)
@@ -309,6 +468,15 @@ fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
     } else {
         registry.find_any(&a.target).into_iter().cloned().collect()
     };
+    // A name served by a family plugin (`gym:CarRacing-v3`): its plugin, with the id in the config.
+    let (targets, config) = if targets.is_empty() && a.target.contains(':') && !looks_like_path(&a.target) {
+        let (e, cfg) = registry.lookup(PluginKind::Env, &a.target, &config)?;
+        let mut e = e.clone();
+        e.name = a.target.clone();
+        (vec![e], cfg)
+    } else {
+        (targets, config)
+    };
     let targets: Vec<Entry> = targets
         .into_iter()
         .filter(|e| kind.is_none_or(|k| e.kind == k))
@@ -319,15 +487,16 @@ fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
             a.target
         )));
     }
-    let spaces = match &a.env {
+    let env_spaces = match &a.env {
         Some(name) => {
             let (entry, cfg) = registry.lookup(PluginKind::Env, name, &Json::Null)?;
-            let env = entry.make_env(&cfg)?;
-            let s = env.spec();
-            vec![(s.observation_space, s.action_space)]
+            let s = entry.make_env(&cfg)?.spec();
+            Some(vec![(s.observation_space, s.action_space)])
         }
-        None => default_spaces(),
+        None => None,
     };
+    let policy_spaces = env_spaces.clone().unwrap_or_else(default_spaces);
+    let wm_spaces = env_spaces.unwrap_or_else(default_world_model_spaces);
     let mut all_passed = true;
     for e in &targets {
         let origin = format!(" ({})", e.origin);
@@ -340,7 +509,7 @@ fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
                 };
                 vec![check_env(&e.name, &mut || e.make_env(&config), &opts)]
             }
-            PluginKind::Policy => spaces
+            PluginKind::Policy => policy_spaces
                 .iter()
                 .map(|(obs, act)| {
                     let ctx = PolicyContext {
@@ -351,7 +520,7 @@ fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
                     check_policy(&e.name, &ctx, &mut || e.make_policy(&config, &ctx))
                 })
                 .collect(),
-            PluginKind::WorldModel => spaces
+            PluginKind::WorldModel => wm_spaces
                 .iter()
                 .map(|(obs, act)| {
                     let ctx = WorldModelContext {
@@ -363,6 +532,13 @@ fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
                 })
                 .collect(),
         };
+        if reports.iter().all(|r| r.unsupported()) {
+            println!(
+                "`{}`{origin} supports none of the spaces tried; name an env it supports with --env\n",
+                e.name
+            );
+            all_passed = false;
+        }
         for mut r in reports {
             r.subject.push_str(&origin);
             println!("{r}\n");

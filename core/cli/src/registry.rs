@@ -8,10 +8,26 @@ use wm_core::{Env, Error, PluginKind, Policy, PolicyContext, Result, StaticPlugi
 
 /// Every plugin the `wmrun` binary links in.
 pub fn builtin_plugins() -> Vec<&'static StaticPlugin> {
-    [wm_env_reach::PLUGINS, wm_policy_random::PLUGINS, wm_linear_wm::PLUGINS]
-        .into_iter()
-        .flatten()
-        .collect()
+    let lists: Vec<&'static [StaticPlugin]> = vec![
+        wm_env_reach::PLUGINS,
+        wm_env_carracing::PLUGINS,
+        wm_policy_random::PLUGINS,
+        wm_linear_wm::PLUGINS,
+        wm_vae_mdnrnn::PLUGINS,
+    ];
+    lists.into_iter().chain(python_plugins()).flatten().collect()
+}
+
+/// The `gym:` env family (gymnasium through embedded Python), with the `python` feature.
+#[cfg(feature = "python")]
+fn python_plugins() -> Option<&'static [StaticPlugin]> {
+    Some(wm_env_gym::PLUGINS)
+}
+
+/// Without the `python` feature there is no `gym:` family (see [`Registry::find`]'s error).
+#[cfg(not(feature = "python"))]
+fn python_plugins() -> Option<&'static [StaticPlugin]> {
+    None
 }
 
 /// Where a plugin came from.
@@ -225,6 +241,14 @@ impl Registry {
         {
             return Ok(e);
         }
+        if cfg!(not(feature = "python")) && kind == PluginKind::Env && name.starts_with("gym:") {
+            return Err(Error::other(format!(
+                "`{name}` is a gymnasium env, but this wmrun was built without Python support (the `python` \
+                 feature, on by default). Rebuild with `cargo build --release --features python` (needs Python 3 \
+                 and its libpython; see docs/GYM.md), or load the bridge as a plugin library: `cargo build \
+                 --release -p wm-env-gym-cdylib`, then `--plugin target/release/libwm_env_gym_cdylib.so`."
+            )));
+        }
         let names: Vec<&str> = self
             .entries
             .iter()
@@ -338,6 +362,25 @@ mod tests {
         );
         let (e, cfg) = r.lookup(PluginKind::Env, "reach", &Json::Null).unwrap();
         assert_eq!((e.name.as_str(), cfg), ("reach", Json::Null));
+    }
+
+    #[test]
+    fn gym_names_reach_the_python_family_or_say_how_to_get_it() {
+        let r = Registry::builtin();
+        let found = r.lookup(PluginKind::Env, "gym:CartPole-v1", &Json::Null);
+        if cfg!(feature = "python") {
+            let (e, cfg) = found.unwrap();
+            assert_eq!(
+                (e.name.as_str(), cfg),
+                ("gym:", serde_json::json!({"id": "CartPole-v1"}))
+            );
+        } else {
+            let e = found.err().unwrap().to_string();
+            assert!(
+                e.contains("without Python support") && e.contains("--features python"),
+                "{e}"
+            );
+        }
     }
 
     #[test]

@@ -233,6 +233,79 @@ impl LinearWorldModel {
     }
 }
 
+impl LinearWorldModel {
+    /// Accumulates (when `accumulate`) the least-squares statistics of a batch and refits;
+    /// returns the latent error of the fit before this batch either way.
+    fn fit(&mut self, batch: &TensorDict, accumulate: bool) -> Result<Metrics> {
+        let obs = batch.get(sequences::OBS)?;
+        let actions = batch.get(sequences::ACTIONS)?;
+        let rewards = batch.get(sequences::REWARDS)?;
+        let dones = batch.get(sequences::DONES)?;
+        let (bsz, t) = match rewards.shape() {
+            [b, t] => (*b, *t),
+            s => {
+                return Err(Error::Shape(format!("rewards of shape {s:?}, expected [B, T]")));
+            }
+        };
+        if obs.numel() != bsz * (t + 1) * self.l {
+            return Err(Error::Shape(format!(
+                "obs of shape {:?}, expected [{bsz}, {}, {:?}]",
+                obs.shape(),
+                t + 1,
+                self.obs_space.shape()
+            )));
+        }
+        let o = obs.view().expect_f32("obs")?;
+        let r = rewards.view().expect_f32("rewards")?;
+        let dn = dones.view();
+        let (l, d, outs) = (self.l, self.d(), self.outs());
+        let mut sq_err = 0.0;
+        let mut n = 0usize;
+        for s in 0..bsz {
+            let seq = actions.view().row(s)?;
+            for k in 0..t {
+                let base = (s * (t + 1) + k) * l;
+                let mut flat = Vec::with_capacity(self.a);
+                self.action_row(seq.row(k)?, &mut flat)?;
+                let x = self.x_row(&o[base..base + l], &flat);
+                let mut y: Vec<f64> = o[base + l..base + 2 * l].iter().map(|&v| v as f64).collect();
+                y.push(r[s * t + k] as f64);
+                y.push(dn.get_f64(s * t + k));
+                let pred = self.apply(&x);
+                for (q, (yq, pq)) in y.iter().zip(&pred).enumerate() {
+                    let e = yq - pq;
+                    if accumulate {
+                        self.sse[q] += e * e;
+                    }
+                    if q < l {
+                        sq_err += e * e;
+                    }
+                }
+                n += 1;
+                if !accumulate {
+                    continue;
+                }
+                for i in 0..d {
+                    for j in 0..d {
+                        self.xtx[i * d + j] += x[i] * x[j];
+                    }
+                    for q in 0..outs {
+                        self.xty[i * outs + q] += x[i] * y[q];
+                    }
+                }
+                self.count += 1.0;
+            }
+        }
+        if accumulate {
+            self.refit()?;
+        }
+        Ok(Metrics::from([
+            ("latent_mse_before_fit".to_string(), sq_err / (n.max(1) * l) as f64),
+            ("transitions_seen".to_string(), self.count),
+        ]))
+    }
+}
+
 impl WorldModel for LinearWorldModel {
     fn spec(&self) -> WorldModelSpec {
         WorldModelSpec {
@@ -312,65 +385,11 @@ impl WorldModel for LinearWorldModel {
     }
 
     fn train(&mut self, batch: &TensorDict) -> Result<Metrics> {
-        let obs = batch.get(sequences::OBS)?;
-        let actions = batch.get(sequences::ACTIONS)?;
-        let rewards = batch.get(sequences::REWARDS)?;
-        let dones = batch.get(sequences::DONES)?;
-        let (bsz, t) = match rewards.shape() {
-            [b, t] => (*b, *t),
-            s => {
-                return Err(Error::Shape(format!("rewards of shape {s:?}, expected [B, T]")));
-            }
-        };
-        if obs.numel() != bsz * (t + 1) * self.l {
-            return Err(Error::Shape(format!(
-                "obs of shape {:?}, expected [{bsz}, {}, {:?}]",
-                obs.shape(),
-                t + 1,
-                self.obs_space.shape()
-            )));
-        }
-        let o = obs.view().expect_f32("obs")?;
-        let r = rewards.view().expect_f32("rewards")?;
-        let dn = dones.view();
-        let (l, d, outs) = (self.l, self.d(), self.outs());
-        let mut sq_err = 0.0;
-        let mut n = 0usize;
-        for s in 0..bsz {
-            let seq = actions.view().row(s)?;
-            for k in 0..t {
-                let base = (s * (t + 1) + k) * l;
-                let mut flat = Vec::with_capacity(self.a);
-                self.action_row(seq.row(k)?, &mut flat)?;
-                let x = self.x_row(&o[base..base + l], &flat);
-                let mut y: Vec<f64> = o[base + l..base + 2 * l].iter().map(|&v| v as f64).collect();
-                y.push(r[s * t + k] as f64);
-                y.push(dn.get_f64(s * t + k));
-                let pred = self.apply(&x);
-                for (q, (yq, pq)) in y.iter().zip(&pred).enumerate() {
-                    let e = yq - pq;
-                    self.sse[q] += e * e;
-                    if q < l {
-                        sq_err += e * e;
-                    }
-                }
-                for i in 0..d {
-                    for j in 0..d {
-                        self.xtx[i * d + j] += x[i] * x[j];
-                    }
-                    for q in 0..outs {
-                        self.xty[i * outs + q] += x[i] * y[q];
-                    }
-                }
-                self.count += 1.0;
-                n += 1;
-            }
-        }
-        self.refit()?;
-        Ok(Metrics::from([
-            ("latent_mse_before_fit".to_string(), sq_err / (n.max(1) * l) as f64),
-            ("transitions_seen".to_string(), self.count),
-        ]))
+        self.fit(batch, true)
+    }
+
+    fn evaluate(&mut self, batch: &TensorDict) -> Result<Metrics> {
+        self.fit(batch, false)
     }
 
     fn save(&self, path: &Path) -> Result<()> {

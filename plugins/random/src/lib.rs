@@ -4,6 +4,11 @@
 //! gymnasium's rules for unbounded boxes). Deterministic mode returns the centre of the
 //! space (0 where a bound is infinite, `start` for `Discrete`), so it is reproducible too.
 //! It has no critic (values are 0) and nothing to learn: `learn` only counts samples.
+//!
+//! The crate also provides [`brownian`], the exploration policy used to collect a world
+//! model's first data.
+
+pub mod brownian;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -192,14 +197,17 @@ fn make(config: &Json, context: &PolicyContext) -> Result<Box<dyn Policy>> {
     Ok(Box::new(RandomPolicy::new(context)))
 }
 
-/// The plugins of this crate: the `random` policy.
-pub const PLUGINS: &[StaticPlugin] = &[StaticPlugin {
-    name: "random",
-    version: env!("CARGO_PKG_VERSION"),
-    description: "uniformly random actions (baseline; learns nothing)",
-    factory: Factory::Policy(make),
-    resolve_config: no_config,
-}];
+/// The plugins of this crate: the `random` and `brownian` policies.
+pub const PLUGINS: &[StaticPlugin] = &[
+    StaticPlugin {
+        name: "random",
+        version: env!("CARGO_PKG_VERSION"),
+        description: "uniformly random actions (baseline; learns nothing)",
+        factory: Factory::Policy(make),
+        resolve_config: no_config,
+    },
+    brownian::PLUGIN,
+];
 
 #[cfg(test)]
 mod tests {

@@ -1,0 +1,539 @@
+//! # vae-mdnrnn
+//!
+//! The World Models world model (Ha & Schmidhuber 2018), as the paper in `shared/paper.txt`
+//! uses it, on candle:
+//!
+//! - **V**: a convolutional VAE over `u8 [H, W, C]` frames (H = W, e.g. 64 or 96; C = 3 for
+//!   RGB, 1 for grayscale, or stacked frames): encoder 32-64-128-256 channels, kernel 4,
+//!   stride 2, ReLU; mean and log-sigma heads of size `latent_dim` (32); a decoder that
+//!   mirrors the encoder with transposed convolutions (World Models' own decoder uses kernels
+//!   5-5-6-6 for 64 pixels; mirroring works for any size and is documented here as our
+//!   choice). Loss: summed squared error plus KL with World Models' KL tolerance.
+//! - **M**: an LSTM (`hidden` 256) over `[z_t, a_t]` with a `mixtures`-component diagonal
+//!   Gaussian mixture head over `z_{t+1}` (shared weights across dimensions), trained with
+//!   the exact mixture negative log-likelihood (log-sum-exp over components), plus a reward
+//!   head (squared error) and a done head (logistic loss).
+//!
+//! **Recurrent state**: `[h, c, a_prev]`, `2 * hidden + A` values (`A` the action width,
+//! one-hot for discrete actions). `predict(state, z_t, a_t)` runs the LSTM on `[z_t, a_t]`
+//! and stores `a_t` as `a_prev`.
+//!
+//! **Features for the policy**: `[z_t, ẑ_{t+1}]` (`2 * latent_dim` values), where `ẑ_{t+1}`
+//! is the **mixture mean** `Σ_k π_k μ_k` of the prediction made from the state at `t` and the
+//! input `[z_t, a_prev]`, i.e. conditioned on the previous action (the policy has not chosen
+//! `a_t` yet). At the start of an episode `a_prev` is zero.
+//!
+//! Every parameter is drawn from a generator seeded by the run's seed, so the same seed
+//! gives the same model; checkpoints are safetensors files holding the weights and both
+//! Adam states, written atomically and checked in full before anything is loaded.
+
+pub mod model;
+pub mod params;
+
+use candle_core::{DType as CDType, Device, Tensor as CTensor};
+use model::{Lstm, MdnHead, Vae, mixture_nll};
+use params::{Adam, Params, ce, init_rng};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use wm_core::batch::sequences;
+use wm_core::plugin::{Factory, Json, parse_config, resolve_config};
+use wm_core::space::standard_normal;
+use wm_core::{
+    DType, Error, Metrics, Mixture, Prediction, Result, Space, StaticPlugin, Tensor, TensorDict, TensorView,
+    WorldModel, WorldModelContext, WorldModelSpec,
+};
+
+/// Configuration (TOML section `[world_model]`). Defaults follow World Models and the paper.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Size of the latent `z`. Default 32.
+    pub latent_dim: usize,
+    /// LSTM hidden size. Default 256.
+    pub hidden: usize,
+    /// Mixture components. Default 5.
+    pub mixtures: usize,
+    /// KL tolerance per latent dimension (World Models: 0.5). Default 0.5.
+    pub kl_tolerance: f64,
+    /// VAE learning rate (Adam). Default 1e-4.
+    pub vae_lr: f64,
+    /// LSTM learning rate (Adam). Default 1e-3.
+    pub rnn_lr: f64,
+    /// Frames per VAE update: a training batch's frames are covered in shuffled steps of
+    /// this many. Default 32.
+    pub vae_batch: usize,
+    /// Global gradient-norm clip of both optimisers. Default 1.0.
+    pub grad_clip: f64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            latent_dim: 32,
+            hidden: 256,
+            mixtures: 5,
+            kl_tolerance: 0.5,
+            vae_lr: 1e-4,
+            rnn_lr: 1e-3,
+            vae_batch: 32,
+            grad_clip: 1.0,
+        }
+    }
+}
+
+/// The world model.
+pub struct VaeMdnRnn {
+    cfg: Config,
+    obs_space: Space,
+    action_space: Space,
+    size: usize,
+    channels: usize,
+    action_width: usize,
+    params: Params,
+    vae: Vae,
+    lstm: Lstm,
+    head: MdnHead,
+    vae_opt: Adam,
+    rnn_opt: Adam,
+    seed: u64,
+}
+
+fn candle(t: &Tensor) -> Result<CTensor> {
+    let shape = t.shape().to_vec();
+    match t.view().data() {
+        wm_core::tensor::DataRef::F32(v) => CTensor::from_slice(v, shape, &Device::Cpu).map_err(ce),
+        wm_core::tensor::DataRef::U8(v) => CTensor::from_slice(v, shape, &Device::Cpu)
+            .map_err(ce)?
+            .to_dtype(CDType::F32)
+            .map_err(ce),
+        wm_core::tensor::DataRef::I64(v) => CTensor::from_slice(v, shape, &Device::Cpu)
+            .map_err(ce)?
+            .to_dtype(CDType::F32)
+            .map_err(ce),
+    }
+}
+
+fn to_core(t: &CTensor) -> Result<Tensor> {
+    let shape = t.dims().to_vec();
+    let v = t.flatten_all().map_err(ce)?.to_vec1::<f32>().map_err(ce)?;
+    Tensor::from_f32(&shape, v)
+}
+
+impl VaeMdnRnn {
+    /// A model for `context`'s spaces: observations `u8 [S, S, C]`, actions a Box or Discrete.
+    pub fn new(cfg: Config, context: &WorldModelContext) -> Result<Self> {
+        let (size, channels) = match &context.observation_space {
+            Space::Box(b) if b.dtype == DType::U8 && b.shape.len() == 3 && b.shape[0] == b.shape[1] => {
+                (b.shape[0], b.shape[2])
+            }
+            other => {
+                return Err(Error::Unsupported(format!(
+                    "vae-mdnrnn needs square u8 image observations [S, S, C], got {}; use `linear` for vector observations",
+                    serde_json::to_string(other).unwrap_or_default()
+                )));
+            }
+        };
+        let action_width = match &context.action_space {
+            Space::Box(b) => b.shape.iter().product(),
+            Space::Discrete { n, .. } => *n as usize,
+            Space::MultiDiscrete { .. } => {
+                return Err(Error::Unsupported(
+                    "vae-mdnrnn supports Box and Discrete actions".into(),
+                ));
+            }
+        };
+        for (k, v) in [
+            ("latent_dim", cfg.latent_dim),
+            ("hidden", cfg.hidden),
+            ("mixtures", cfg.mixtures),
+            ("vae_batch", cfg.vae_batch),
+        ] {
+            if v == 0 {
+                return Err(Error::config(k, "must be at least 1"));
+            }
+        }
+        let mut params = Params::default();
+        let mut rng = init_rng(context.seed);
+        let vae = Vae::new(&mut params, &mut rng, channels, size, cfg.latent_dim)?;
+        let lstm = Lstm::new(&mut params, &mut rng, cfg.latent_dim + action_width, cfg.hidden)?;
+        let head = MdnHead::new(&mut params, &mut rng, cfg.hidden, cfg.mixtures, cfg.latent_dim)?;
+        let clip = Some(cfg.grad_clip).filter(|c| *c > 0.0);
+        let vae_opt = Adam::new(params.with_prefix("vae."), cfg.vae_lr, 0.0, clip)?;
+        let rnn_opt = Adam::new(params.with_prefix("rnn."), cfg.rnn_lr, 0.0, clip)?;
+        Ok(VaeMdnRnn {
+            cfg,
+            obs_space: context.observation_space.clone(),
+            action_space: context.action_space.clone(),
+            size,
+            channels,
+            action_width,
+            params,
+            vae,
+            lstm,
+            head,
+            vae_opt,
+            rnn_opt,
+            seed: context.seed,
+        })
+    }
+
+    /// Number of trainable parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.params.count()
+    }
+
+    /// `u8 [B, S, S, C]` to `f32 [B, C, S, S]` in [0, 1].
+    fn frames(&self, obs: TensorView<'_>) -> Result<CTensor> {
+        let want = [self.size, self.size, self.channels];
+        let b = match obs.shape().split_first() {
+            Some((&b, rest)) if rest == want => b,
+            _ => {
+                return Err(Error::Shape(format!(
+                    "observations of shape {:?}, expected [B, {want:?}...]",
+                    obs.shape()
+                )));
+            }
+        };
+        let px = obs
+            .as_u8()
+            .ok_or_else(|| Error::Shape(format!("observations must be u8, got {}", obs.dtype())))?;
+        let t = CTensor::from_slice(px, (b, self.size, self.size, self.channels), &Device::Cpu).map_err(ce)?;
+        (t.to_dtype(CDType::F32).map_err(ce)?.permute((0, 3, 1, 2)).map_err(ce)? / 255.0).map_err(ce)
+    }
+
+    /// Actions `[B, A...]` as `f32 [B, A]` (one-hot for discrete actions).
+    fn actions(&self, a: TensorView<'_>) -> Result<CTensor> {
+        let b = *a
+            .shape()
+            .first()
+            .ok_or_else(|| Error::Shape("actions need a batch axis".into()))?;
+        let v: Vec<f32> = match &self.action_space {
+            Space::Box(_) => (0..a.numel()).map(|i| a.get_f64(i) as f32).collect(),
+            Space::Discrete { n, start } => {
+                let ids = a
+                    .as_i64()
+                    .ok_or_else(|| Error::Shape("discrete actions are i64".into()))?;
+                let mut v = vec![0.0; b * *n as usize];
+                for (r, &k) in ids.iter().enumerate() {
+                    let j = k - start;
+                    if j < 0 || j >= *n as i64 {
+                        return Err(Error::InvalidValue(format!("action {k} outside Discrete({n})")));
+                    }
+                    v[r * *n as usize + j as usize] = 1.0;
+                }
+                v
+            }
+            Space::MultiDiscrete { .. } => unreachable!("refused at creation"),
+        };
+        if v.len() != b * self.action_width {
+            return Err(Error::Shape(format!(
+                "actions of shape {:?}, expected [B, {}]",
+                a.shape(),
+                self.action_width
+            )));
+        }
+        CTensor::from_vec(v, (b, self.action_width), &Device::Cpu).map_err(ce)
+    }
+
+    fn split_state(&self, state: TensorView<'_>) -> Result<(CTensor, CTensor, CTensor)> {
+        let h = self.cfg.hidden;
+        let width = 2 * h + self.action_width;
+        let b = match state.shape() {
+            [b, w] if *w == width => *b,
+            s => return Err(Error::Shape(format!("state of shape {s:?}, expected [B, {width}]"))),
+        };
+        let s = CTensor::from_slice(state.expect_f32("state")?, (b, width), &Device::Cpu).map_err(ce)?;
+        Ok((
+            s.narrow(1, 0, h).map_err(ce)?,
+            s.narrow(1, h, h).map_err(ce)?,
+            s.narrow(1, 2 * h, self.action_width).map_err(ce)?,
+        ))
+    }
+
+    fn latents(&self, z: TensorView<'_>) -> Result<CTensor> {
+        match z.shape() {
+            [b, l] if *l == self.cfg.latent_dim => {
+                CTensor::from_slice(z.expect_f32("latents")?, (*b, *l), &Device::Cpu).map_err(ce)
+            }
+            s => Err(Error::Shape(format!(
+                "latents of shape {s:?}, expected [B, {}]",
+                self.cfg.latent_dim
+            ))),
+        }
+    }
+
+    /// The VAE losses over `frames` (`[N, C, H, W]`): with `update`, one Adam step per
+    /// `vae_batch` frames, in a shuffled order, covering every frame once; without, one pass
+    /// over all of them. Returns the mean `(reconstruction, kl, grad norm)`.
+    fn vae_step(&mut self, frames: &CTensor, rng: &mut ChaCha8Rng, update: bool) -> Result<(f64, f64, f64)> {
+        let n = frames.dim(0).map_err(ce)?;
+        let mut order: Vec<u32> = (0..n as u32).collect();
+        if update {
+            rand::seq::SliceRandom::shuffle(order.as_mut_slice(), rng);
+        }
+        let size = if update { self.cfg.vae_batch } else { n.max(1) };
+        let (mut recon_sum, mut kl_sum, mut norm_sum, mut steps) = (0.0, 0.0, 0.0, 0usize);
+        let s = |t: &CTensor| t.to_scalar::<f32>().map(|v| v as f64).map_err(ce);
+        for part in order.chunks(size) {
+            let take = part.len();
+            let idx = CTensor::from_vec(part.to_vec(), take, &Device::Cpu).map_err(ce)?;
+            let x = frames.index_select(&idx, 0).map_err(ce)?;
+            let eps: Vec<f32> = (0..take * self.cfg.latent_dim)
+                .map(|_| standard_normal(rng) as f32)
+                .collect();
+            let eps = CTensor::from_vec(eps, (take, self.cfg.latent_dim), &Device::Cpu).map_err(ce)?;
+            let (loss, recon, kl) = self.vae.loss(&x, &eps, self.cfg.kl_tolerance)?;
+            if update {
+                norm_sum += self.vae_opt.step(&loss.backward().map_err(ce)?)?;
+            }
+            recon_sum += s(&recon)? * take as f64;
+            kl_sum += s(&kl)? * take as f64;
+            steps += 1;
+        }
+        let n = n.max(1) as f64;
+        Ok((recon_sum / n, kl_sum / n, norm_sum / steps.max(1) as f64))
+    }
+
+    /// One LSTM update on latent sequences `z [B, T+1, L]` with actions `[B, T, A]`.
+    fn rnn_step(&mut self, z: &CTensor, a: &CTensor, r: &CTensor, d: &CTensor, update: bool) -> Result<Metrics> {
+        let (b, t1, _) = z.dims3().map_err(ce)?;
+        let t = t1 - 1;
+        let mut h = CTensor::zeros((b, self.cfg.hidden), CDType::F32, &Device::Cpu).map_err(ce)?;
+        let mut c = h.clone();
+        let (mut nll, mut rmse, mut dbce) = (Vec::new(), Vec::new(), Vec::new());
+        for k in 0..t {
+            let zk = z.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
+            let ak = a.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
+            let x = CTensor::cat(&[&zk, &ak], 1).map_err(ce)?;
+            (h, c) = self.lstm.step(&x, &h, &c)?;
+            let out = self.head.forward(&h)?;
+            let target = z.narrow(1, k + 1, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
+            nll.push(mixture_nll(&out, &target)?);
+            let rk = r.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
+            rmse.push((out.reward - &rk).map_err(ce)?.sqr().map_err(ce)?);
+            let dk = d.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
+            dbce.push(bce_with_logits(&out.done_logit, &dk)?);
+            // A finished episode does not leak its memory into the next one.
+            let keep = (1.0 - &dk).map_err(ce)?.unsqueeze(1).map_err(ce)?;
+            h = h.broadcast_mul(&keep).map_err(ce)?;
+            c = c.broadcast_mul(&keep).map_err(ce)?;
+        }
+        let mean = |v: Vec<CTensor>| -> Result<CTensor> { CTensor::stack(&v, 0).map_err(ce)?.mean_all().map_err(ce) };
+        let nll = (mean(nll)? / self.cfg.latent_dim as f64).map_err(ce)?;
+        let rmse = mean(rmse)?;
+        let dbce = mean(dbce)?;
+        let loss = ((&nll + &rmse).map_err(ce)? + &dbce).map_err(ce)?;
+        let s = |t: &CTensor| t.to_scalar::<f32>().map(|v| v as f64).map_err(ce);
+        let mut m = Metrics::from([
+            ("rnn/nll_per_dim".to_string(), s(&nll)?),
+            ("rnn/reward_mse".to_string(), s(&rmse)?),
+            ("rnn/done_bce".to_string(), s(&dbce)?),
+        ]);
+        if update {
+            let norm = self.rnn_opt.step(&loss.backward().map_err(ce)?)?;
+            m.insert("rnn/grad_norm".into(), norm);
+        }
+        Ok(m)
+    }
+
+    fn meta(&self) -> Vec<(&'static str, f32)> {
+        vec![
+            ("latent_dim", self.cfg.latent_dim as f32),
+            ("hidden", self.cfg.hidden as f32),
+            ("mixtures", self.cfg.mixtures as f32),
+            ("size", self.size as f32),
+            ("channels", self.channels as f32),
+            ("action_width", self.action_width as f32),
+        ]
+    }
+}
+
+/// Numerically stable logistic loss: `max(x, 0) - x y + log(1 + exp(-|x|))`.
+fn bce_with_logits(x: &CTensor, y: &CTensor) -> Result<CTensor> {
+    let pos = x.relu().map_err(ce)?;
+    let xy = (x * y).map_err(ce)?;
+    let soft = (x.abs().map_err(ce)?.neg().map_err(ce)?.exp().map_err(ce)? + 1.0)
+        .map_err(ce)?
+        .log()
+        .map_err(ce)?;
+    ((pos - xy).map_err(ce)? + soft).map_err(ce)
+}
+
+impl WorldModel for VaeMdnRnn {
+    fn spec(&self) -> WorldModelSpec {
+        WorldModelSpec {
+            observation_space: self.obs_space.clone(),
+            action_space: self.action_space.clone(),
+            latent_dim: self.cfg.latent_dim,
+            state_dim: 2 * self.cfg.hidden + self.action_width,
+            num_mixtures: self.cfg.mixtures,
+            feature_dim: 2 * self.cfg.latent_dim,
+        }
+    }
+
+    fn encode(&mut self, obs: TensorView<'_>) -> Result<Tensor> {
+        let (mu, _) = self.vae.encode(&self.frames(obs)?)?;
+        to_core(&mu)
+    }
+
+    fn decode(&mut self, z: TensorView<'_>) -> Result<Tensor> {
+        let y = self.vae.decode(&self.latents(z)?)?;
+        let y = (y.permute((0, 2, 3, 1)).map_err(ce)? * 255.0)
+            .map_err(ce)?
+            .round()
+            .map_err(ce)?;
+        let y = y.clamp(0f32, 255f32).map_err(ce)?.to_dtype(CDType::U8).map_err(ce)?;
+        let shape = y.dims().to_vec();
+        Tensor::from_u8(&shape, y.flatten_all().map_err(ce)?.to_vec1::<u8>().map_err(ce)?)
+    }
+
+    fn initial_state(&mut self, batch: usize) -> Result<Tensor> {
+        Ok(Tensor::zeros(
+            DType::F32,
+            &[batch, 2 * self.cfg.hidden + self.action_width],
+        ))
+    }
+
+    fn predict(&mut self, state: TensorView<'_>, z: TensorView<'_>, action: TensorView<'_>) -> Result<Prediction> {
+        let (h, c, _) = self.split_state(state)?;
+        let z = self.latents(z)?;
+        let a = self.actions(action)?;
+        if z.dim(0).map_err(ce)? != h.dim(0).map_err(ce)? || a.dim(0).map_err(ce)? != h.dim(0).map_err(ce)? {
+            return Err(Error::Shape(
+                "state, latents and actions must have the same batch size".into(),
+            ));
+        }
+        let x = CTensor::cat(&[&z, &a], 1).map_err(ce)?;
+        let (h2, c2) = self.lstm.step(&x, &h, &c)?;
+        let out = self.head.forward(&h2)?;
+        let state = CTensor::cat(&[&h2, &c2, &a], 1).map_err(ce)?;
+        let done = candle_nn::ops::sigmoid(&out.done_logit).map_err(ce)?;
+        Ok(Prediction {
+            state: to_core(&state)?,
+            mixture: Mixture {
+                weights: to_core(&out.log_pi.exp().map_err(ce)?)?,
+                means: to_core(&out.mu)?,
+                stds: to_core(&out.logsigma.exp().map_err(ce)?)?,
+            },
+            reward: out.reward.to_vec1::<f32>().map_err(ce)?,
+            done: done.to_vec1::<f32>().map_err(ce)?,
+        })
+    }
+
+    fn features(&mut self, z: TensorView<'_>, state: TensorView<'_>) -> Result<Tensor> {
+        let (h, c, a_prev) = self.split_state(state)?;
+        let zc = self.latents(z)?;
+        let x = CTensor::cat(&[&zc, &a_prev], 1).map_err(ce)?;
+        let (h2, _) = self.lstm.step(&x, &h, &c)?;
+        let out = self.head.forward(&h2)?;
+        let pi = out.log_pi.exp().map_err(ce)?.unsqueeze(2).map_err(ce)?;
+        let zhat = out.mu.broadcast_mul(&pi).map_err(ce)?.sum(1).map_err(ce)?;
+        to_core(&CTensor::cat(&[&zc, &zhat], 1).map_err(ce)?)
+    }
+
+    fn train(&mut self, batch: &TensorDict) -> Result<Metrics> {
+        self.run(batch, true)
+    }
+
+    fn evaluate(&mut self, batch: &TensorDict) -> Result<Metrics> {
+        self.run(batch, false)
+    }
+
+    fn save(&self, path: &Path) -> Result<()> {
+        params::save(
+            path,
+            &self.params,
+            &[("vae", &self.vae_opt), ("rnn", &self.rnn_opt)],
+            &self.meta(),
+        )
+    }
+
+    fn load(&mut self, path: &Path) -> Result<()> {
+        let meta = self.meta();
+        params::load(
+            path,
+            &self.params,
+            &mut [("vae", &mut self.vae_opt), ("rnn", &mut self.rnn_opt)],
+            &meta,
+        )
+    }
+}
+
+impl VaeMdnRnn {
+    /// Computes the losses of a sequence batch and, when `update`, takes one step of the
+    /// parts the batch's phase selects.
+    fn run(&mut self, batch: &TensorDict, update: bool) -> Result<Metrics> {
+        let phase = sequences::phase(batch)?;
+        let obs = batch.get(sequences::OBS)?;
+        let actions = batch.get(sequences::ACTIONS)?;
+        let (b, t1) = match obs.shape() {
+            [b, t1, ..] if *t1 >= 2 => (*b, *t1),
+            s => {
+                return Err(Error::Shape(format!(
+                    "obs of shape {s:?}, expected [B, T+1, ...] with T >= 1"
+                )));
+            }
+        };
+        let t = t1 - 1;
+        let flat: Vec<usize> = std::iter::once(b * t1)
+            .chain(obs.shape()[2..].iter().copied())
+            .collect();
+        let frames = self.frames(obs.clone().reshape(&flat)?.view())?;
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ (self.vae_opt_steps() << 1));
+        let mut m = Metrics::new();
+        if phase != sequences::PHASE_DYNAMICS {
+            let (recon, kl, vnorm) = self.vae_step(&frames, &mut rng, update)?;
+            m.insert("vae/reconstruction".into(), recon);
+            m.insert("vae/kl".into(), kl);
+            if update {
+                m.insert("vae/grad_norm".into(), vnorm);
+            }
+        }
+        if phase == sequences::PHASE_REPRESENTATION {
+            return Ok(m);
+        }
+        // The LSTM trains on the (now updated) encoder's means, without gradients into V.
+        let (mu, _) = self.vae.encode(&frames)?;
+        let z = mu.detach().reshape((b, t1, self.cfg.latent_dim)).map_err(ce)?;
+        let a_flat: Vec<usize> = std::iter::once(b * t)
+            .chain(actions.shape()[2..].iter().copied())
+            .collect();
+        let a = self
+            .actions(actions.clone().reshape(&a_flat)?.view())?
+            .reshape((b, t, self.action_width))
+            .map_err(ce)?;
+        let r = candle(batch.get(sequences::REWARDS)?)?;
+        let d = candle(batch.get(sequences::DONES)?)?;
+        if r.dims() != [b, t] || d.dims() != [b, t] {
+            return Err(Error::Shape(format!(
+                "rewards {:?} and dones {:?}, expected [{b}, {t}]",
+                r.dims(),
+                d.dims()
+            )));
+        }
+        m.extend(self.rnn_step(&z, &a, &r, &d, update)?);
+        Ok(m)
+    }
+
+    fn vae_opt_steps(&self) -> u64 {
+        self.vae_opt.steps()
+    }
+}
+
+fn make(config: &Json, context: &WorldModelContext) -> Result<Box<dyn WorldModel>> {
+    Ok(Box::new(VaeMdnRnn::new(parse_config(config)?, context)?))
+}
+
+/// The plugins of this crate: the `vae-mdnrnn` world model.
+pub const PLUGINS: &[StaticPlugin] = &[StaticPlugin {
+    name: "vae-mdnrnn",
+    version: env!("CARGO_PKG_VERSION"),
+    description: "World Models: conv VAE + LSTM with a Gaussian-mixture head (candle)",
+    factory: Factory::WorldModel(make),
+    resolve_config: resolve_config::<Config>,
+}];
+
+#[cfg(test)]
+mod tests;

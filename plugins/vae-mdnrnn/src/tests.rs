@@ -1,0 +1,256 @@
+use super::*;
+use wm_core::check::check_world_model;
+
+fn ctx(action_space: Space) -> WorldModelContext {
+    WorldModelContext {
+        observation_space: Space::uniform_box(&[64, 64, 3], DType::U8, 0.0, 255.0),
+        action_space,
+        seed: 1,
+    }
+}
+
+fn small() -> Config {
+    Config {
+        latent_dim: 8,
+        hidden: 32,
+        mixtures: 3,
+        vae_batch: 8,
+        ..Config::default()
+    }
+}
+
+/// Frames of a bright disc at a position that moves with `t`.
+fn disc_frames(n: usize, offset: usize) -> Vec<u8> {
+    let mut v = vec![0u8; n * 64 * 64 * 3];
+    for i in 0..n {
+        let t = (i + offset) as f64 * 0.7;
+        let (cx, cy) = (32.0 + 18.0 * t.cos(), 32.0 + 18.0 * t.sin());
+        for y in 0..64 {
+            for x in 0..64 {
+                let d = ((x as f64 - cx).powi(2) + (y as f64 - cy).powi(2)).sqrt();
+                let p = &mut v[((i * 64 + y) * 64 + x) * 3..][..3];
+                let on = (8.0 - d).clamp(0.0, 1.0);
+                p[0] = (40.0 + 200.0 * on) as u8;
+                p[1] = (90.0 * (1.0 - on)) as u8;
+                p[2] = 60;
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn mixture_nll_matches_the_closed_form() {
+    // Two components over two dimensions, written out by hand.
+    let log_pi = CTensor::from_vec(vec![0.3f32.ln(), 0.7f32.ln()], (1, 2), &Device::Cpu).unwrap();
+    let mu = CTensor::from_vec(vec![0.0f32, 1.0, -1.0, 2.0], (1, 2, 2), &Device::Cpu).unwrap();
+    let sig = [0.5f64, 2.0, 1.0, 0.25];
+    let logsigma = CTensor::from_vec(
+        sig.iter().map(|s| s.ln() as f32).collect::<Vec<_>>(),
+        (1, 2, 2),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let zero = CTensor::zeros(1, CDType::F32, &Device::Cpu).unwrap();
+    let out = model::MdnOut {
+        log_pi,
+        mu,
+        logsigma,
+        reward: zero.clone(),
+        done_logit: zero,
+    };
+    let z = [0.4f64, 1.5];
+    let zt = CTensor::from_vec(z.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 2), &Device::Cpu).unwrap();
+    let got = mixture_nll(&out, &zt).unwrap().to_vec1::<f32>().unwrap()[0] as f64;
+    let pdf =
+        |x: f64, m: f64, s: f64| (-(x - m).powi(2) / (2.0 * s * s)).exp() / (s * (2.0 * std::f64::consts::PI).sqrt());
+    let p = 0.3 * pdf(z[0], 0.0, 0.5) * pdf(z[1], 1.0, 2.0) + 0.7 * pdf(z[0], -1.0, 1.0) * pdf(z[1], 2.0, 0.25);
+    assert!((got + p.ln()).abs() < 1e-4, "{got} vs {}", -p.ln());
+    // A far-away target stays finite (log-sum-exp, not a log of a sum of underflowed terms).
+    let far = CTensor::from_vec(vec![60f32, -80.0], (1, 2), &Device::Cpu).unwrap();
+    let v = mixture_nll(&out, &far).unwrap().to_vec1::<f32>().unwrap()[0];
+    assert!(v.is_finite() && v > 1000.0, "{v}");
+}
+
+#[test]
+fn the_vae_loss_falls_on_generated_frames() {
+    let mut m = VaeMdnRnn::new(
+        Config {
+            vae_lr: 1e-3,
+            ..small()
+        },
+        &ctx(Space::discrete(3)),
+    )
+    .unwrap();
+    let frames = CTensor::from_vec(disc_frames(16, 0), (16, 64, 64, 3), &Device::Cpu).unwrap();
+    let frames = (frames.to_dtype(CDType::F32).unwrap().permute((0, 3, 1, 2)).unwrap() / 255.0).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let first = m.vae_step(&frames, &mut rng, true).unwrap().0;
+    let mut last = first;
+    for _ in 0..40 {
+        last = m.vae_step(&frames, &mut rng, true).unwrap().0;
+    }
+    assert!(last < 0.5 * first, "reconstruction error {first} -> {last}");
+}
+
+#[test]
+fn the_lstm_learns_a_deterministic_latent_sequence() {
+    let mut m = VaeMdnRnn::new(
+        Config {
+            rnn_lr: 1e-2,
+            grad_clip: 10.0,
+            ..small()
+        },
+        &ctx(Space::discrete(2)),
+    )
+    .unwrap();
+    // z_{t+1} = rotate(z_t) in the first two dimensions, others constant; action ignored.
+    let (b, t) = (8, 12);
+    let mut z = Vec::new();
+    for s in 0..b {
+        let mut ang = s as f32 * 0.5;
+        for _ in 0..=t {
+            z.extend([ang.cos(), ang.sin(), 0.5, -0.5, 0.0, 0.0, 0.0, 0.0]);
+            ang += 0.4;
+        }
+    }
+    let zt = CTensor::from_vec(z, (b, t + 1, 8), &Device::Cpu).unwrap();
+    let mut a = vec![0f32; b * t * 2];
+    a.iter_mut().step_by(2).for_each(|x| *x = 1.0);
+    let at = CTensor::from_vec(a, (b, t, 2), &Device::Cpu).unwrap();
+    let r = CTensor::zeros((b, t), CDType::F32, &Device::Cpu).unwrap();
+    let first = m.rnn_step(&zt, &at, &r, &r, true).unwrap()["rnn/nll_per_dim"];
+    let mut last = first;
+    for _ in 0..400 {
+        last = m.rnn_step(&zt, &at, &r, &r, true).unwrap()["rnn/nll_per_dim"];
+    }
+    assert!(last < first - 2.0, "NLL per dimension {first} -> {last}");
+    // The mixture mean predicts the next latent closely.
+    let state = m.initial_state(1).unwrap();
+    let z0 = Tensor::from_f32(&[1, 8], vec![1.0, 0.0, 0.5, -0.5, 0.0, 0.0, 0.0, 0.0]).unwrap();
+    let p = m
+        .predict(state.view(), z0.view(), Tensor::from_i64(&[1], vec![0]).unwrap().view())
+        .unwrap();
+    let mean = p.mixture.mean().unwrap();
+    let mv = mean.as_f32().unwrap();
+    assert!(
+        (mv[0] - 0.4f32.cos()).abs() < 0.15 && (mv[1] - 0.4f32.sin()).abs() < 0.15,
+        "{mv:?}"
+    );
+}
+
+#[test]
+fn passes_the_conformance_suite() {
+    for action_space in [Space::uniform_box(&[3], DType::F32, -1.0, 1.0), Space::discrete(5)] {
+        let c = ctx(action_space);
+        let cfg = serde_json::to_value(small()).unwrap();
+        let report = check_world_model("vae-mdnrnn", &c, &mut || make(&cfg, &c));
+        assert!(report.passed(), "{report}");
+    }
+}
+
+#[test]
+fn same_seed_same_model_and_checkpoints_round_trip() {
+    let c = ctx(Space::discrete(3));
+    let mut a = VaeMdnRnn::new(small(), &c).unwrap();
+    let mut b = VaeMdnRnn::new(small(), &c).unwrap();
+    let obs = Tensor::from_u8(&[2, 64, 64, 3], disc_frames(2, 3)).unwrap();
+    assert!(a.encode(obs.view()).unwrap().bitwise_eq(&b.encode(obs.view()).unwrap()));
+
+    let seq = TensorDict::new()
+        .with(
+            sequences::OBS,
+            Tensor::from_u8(&[1, 3, 64, 64, 3], disc_frames(3, 0)).unwrap(),
+        )
+        .with(sequences::ACTIONS, Tensor::from_i64(&[1, 2], vec![0, 2]).unwrap())
+        .with(sequences::REWARDS, Tensor::from_f32(&[1, 2], vec![0.1, 0.2]).unwrap())
+        .with(sequences::DONES, Tensor::from_u8(&[1, 2], vec![0, 1]).unwrap());
+    a.train(&seq).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("wm.safetensors");
+    a.save(&path).unwrap();
+    b.load(&path).unwrap();
+    assert!(a.encode(obs.view()).unwrap().bitwise_eq(&b.encode(obs.view()).unwrap()));
+    // Training continues identically: the optimiser state came along.
+    let ma = a.train(&seq).unwrap();
+    let mb = b.train(&seq).unwrap();
+    assert_eq!(ma, mb);
+
+    // A corrupt file and one of another shape are refused and change nothing.
+    let before = b.encode(obs.view()).unwrap();
+    std::fs::write(dir.path().join("bad"), b"not a checkpoint").unwrap();
+    let e = b.load(&dir.path().join("bad")).unwrap_err().to_string();
+    assert!(e.contains("not a readable safetensors checkpoint"), "{e}");
+    let other = VaeMdnRnn::new(
+        Config {
+            latent_dim: 4,
+            ..small()
+        },
+        &c,
+    )
+    .unwrap();
+    other.save(&path).unwrap();
+    let e = b.load(&path).unwrap_err().to_string();
+    assert!(e.contains("latent_dim is 4"), "{e}");
+    assert!(b.encode(obs.view()).unwrap().bitwise_eq(&before));
+}
+
+#[test]
+fn refuses_vector_observations() {
+    let c = WorldModelContext {
+        observation_space: Space::uniform_box(&[4], DType::F32, -1.0, 1.0),
+        action_space: Space::discrete(2),
+        seed: 0,
+    };
+    let e = VaeMdnRnn::new(Config::default(), &c).err().unwrap().to_string();
+    assert!(e.contains("use `linear`"), "{e}");
+}
+
+#[test]
+fn evaluate_changes_nothing_and_phases_pick_the_part() {
+    let c = ctx(Space::discrete(3));
+    let mut m = VaeMdnRnn::new(small(), &c).unwrap();
+    let obs = Tensor::from_u8(&[1, 64, 64, 3], disc_frames(1, 5)).unwrap();
+    let seq = |phase: u8| {
+        TensorDict::new()
+            .with(
+                sequences::OBS,
+                Tensor::from_u8(&[1, 3, 64, 64, 3], disc_frames(3, 0)).unwrap(),
+            )
+            .with(sequences::ACTIONS, Tensor::from_i64(&[1, 2], vec![0, 2]).unwrap())
+            .with(sequences::REWARDS, Tensor::from_f32(&[1, 2], vec![0.1, 0.2]).unwrap())
+            .with(sequences::DONES, Tensor::from_u8(&[1, 2], vec![0, 0]).unwrap())
+            .with(sequences::PHASE, Tensor::from_u8(&[1], vec![phase]).unwrap())
+    };
+    let z0 = m.encode(obs.view()).unwrap();
+    let e1 = m.evaluate(&seq(0)).unwrap();
+    assert_eq!(e1, m.evaluate(&seq(0)).unwrap());
+    assert!(e1.contains_key("vae/reconstruction") && e1.contains_key("rnn/nll_per_dim"));
+    assert!(
+        m.encode(obs.view()).unwrap().bitwise_eq(&z0),
+        "evaluate must not update"
+    );
+
+    let state = m.initial_state(1).unwrap();
+    let a = Tensor::from_i64(&[1], vec![1]).unwrap();
+    let p0 = m.predict(state.view(), z0.view(), a.view()).unwrap();
+    let dyn_only = m.train(&seq(sequences::PHASE_DYNAMICS)).unwrap();
+    assert!(!dyn_only.contains_key("vae/reconstruction"));
+    assert!(
+        m.encode(obs.view()).unwrap().bitwise_eq(&z0),
+        "the dynamics phase leaves the VAE alone"
+    );
+    let p1 = m.predict(state.view(), z0.view(), a.view()).unwrap();
+    assert!(
+        !p1.mixture.means.bitwise_eq(&p0.mixture.means),
+        "the dynamics phase updates the LSTM"
+    );
+    let rep_only = m.train(&seq(sequences::PHASE_REPRESENTATION)).unwrap();
+    assert!(!rep_only.contains_key("rnn/nll_per_dim"));
+    assert!(!m.encode(obs.view()).unwrap().bitwise_eq(&z0));
+    let p2 = m.predict(state.view(), z0.view(), a.view()).unwrap();
+    assert!(
+        p2.mixture.means.bitwise_eq(&p1.mixture.means),
+        "the representation phase leaves the LSTM alone"
+    );
+}

@@ -1,0 +1,110 @@
+"""wmrun's native envs as gymnasium envs.
+
+Importing this package registers gymnasium ids for the envs built into the extension module:
+
+- ``wmrun/Reach-v0``: the ``reach`` env, continuous actions, vector observations;
+- ``wmrun/ReachDiscrete-v0``: ``reach`` with ``Discrete(5)`` actions;
+- ``wmrun/ReachPixels-v0``: ``reach`` with pixel observations;
+- ``wmrun/CarRacing-v0``: the ``carracing`` env (Gymnasium's CarRacing rebuilt in Rust).
+
+Any other config goes through ``gymnasium.make`` keyword arguments, which are the plugin's
+config keys (``gymnasium.make("wmrun/Reach-v0", max_steps=50)``), or use
+``WmrunEnv("reach", max_steps=50)`` directly. The native env does its own time limit
+(``truncated``), so these ids add no ``TimeLimit`` wrapper. The GIL is released while the
+native code runs.
+"""
+
+import json
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from . import _native
+
+__all__ = ["WmrunEnv", "IDS", "plugins", "resolve_config"]
+
+_DTYPES = {"u8": np.uint8, "f32": np.float32, "i64": np.int64}
+
+
+def _bound(v):
+    if isinstance(v, str):
+        return {"inf": np.inf, "-inf": -np.inf}[v]
+    return v
+
+
+def _space(desc):
+    """A gymnasium space from a wmrun space as JSON."""
+    kind = desc["type"]
+    if kind == "box":
+        dtype = _DTYPES[desc["dtype"]]
+        shape = tuple(desc["shape"])
+
+        def bounds(b):
+            b = [_bound(x) for x in b] if isinstance(b, list) else _bound(b)
+            return np.broadcast_to(np.asarray(b, dtype=np.float64), shape).astype(dtype)
+
+        return spaces.Box(low=bounds(desc["low"]), high=bounds(desc["high"]), shape=shape, dtype=dtype)
+    if kind == "discrete":
+        return spaces.Discrete(desc["n"], start=desc.get("start", 0))
+    if kind == "multi_discrete":
+        return spaces.MultiDiscrete(np.asarray(desc["nvec"], dtype=np.int64))
+    raise ValueError(f"unknown wmrun space {desc!r}")
+
+
+class WmrunEnv(gymnasium.Env):
+    """A native wmrun env plugin (``name``) as a ``gymnasium.Env``; ``config`` are its config keys."""
+
+    # What gymnasium.make sees before making one; each instance states its own.
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, name, render_mode=None, **config):
+        self._env = _native.NativeEnv(name, json.dumps(config))
+        self.spec_wmrun = json.loads(self._env.spec_json())
+        self.observation_space = _space(self.spec_wmrun["observation_space"])
+        self.action_space = _space(self.spec_wmrun["action_space"])
+        renders = self.spec_wmrun.get("render_size") is not None
+        fps = self.spec_wmrun.get("metadata", {}).get("render_fps", 30)
+        self.metadata = {"render_modes": ["rgb_array"] if renders else [], "render_fps": fps}
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        obs, info = self._env.reset(seed, json.dumps(options) if options else None)
+        return obs, json.loads(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        return obs, reward, terminated, truncated, json.loads(info)
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._env.render()
+        return None
+
+    def close(self):
+        self._env.close()
+
+
+def plugins():
+    """The native env plugins: ``(name, version, description)`` tuples."""
+    return _native.plugins()
+
+
+def resolve_config(name, **config):
+    """The config of env ``name`` with every default filled in."""
+    return json.loads(_native.resolve_config(name, json.dumps(config)))
+
+
+IDS = {
+    "wmrun/Reach-v0": {"name": "reach"},
+    "wmrun/ReachDiscrete-v0": {"name": "reach", "discrete": True},
+    "wmrun/ReachPixels-v0": {"name": "reach", "observation": "pixels"},
+    "wmrun/CarRacing-v0": {"name": "carracing"},
+}
+
+for _id, _kwargs in IDS.items():
+    if _id not in gymnasium.envs.registry:
+        gymnasium.register(_id, entry_point=WmrunEnv, kwargs=dict(_kwargs))
