@@ -86,3 +86,41 @@ fn wrong_action_batch_is_an_error() {
     let e = v.step(Tensor::from_i64(&[2], vec![0, 1]).unwrap().view()).unwrap_err();
     assert!(e.to_string().contains("wants f32 [2]"), "{e}");
 }
+
+#[test]
+fn a_panic_in_a_worker_thread_is_an_error_naming_the_env() {
+    let p = wm_broken_plugins::PLUGINS
+        .iter()
+        .find(|p| p.name == "broken-panic-step")
+        .unwrap();
+    let wm_core::Factory::Env(make) = p.factory else {
+        panic!("an env")
+    };
+    let envs = (0..4).map(|_| make(&Json::Null).unwrap()).collect();
+    let mut v = VecEnv::new(envs, 2).unwrap();
+    v.reset(Some(0)).unwrap();
+    let a = Tensor::from_f32(&[4, 1], vec![0.1; 4]).unwrap();
+    v.step(a.view()).unwrap();
+    v.step(a.view()).unwrap();
+    let e = v.step(a.view()).unwrap_err();
+    assert!(
+        matches!(&e, wm_core::Error::Panic(m) if m.contains("env 0") && m.contains("exploded")),
+        "{e}"
+    );
+    // The worker that owns envs 2 and 3 caught its panics too: the vector is still usable to
+    // report errors (each env is now poisoned or needs a reset) rather than hanging.
+    let e = v.step(a.view()).unwrap_err();
+    assert!(!e.to_string().is_empty());
+    drop(v); // joins the worker thread
+}
+
+#[test]
+fn rendering_reaches_envs_on_worker_threads() {
+    let mut v = VecEnv::new(reach_envs(3, serde_json::json!({"pixel_size": 16})), 3).unwrap();
+    v.reset(Some(4)).unwrap();
+    let mut single = reach_envs(1, serde_json::json!({"pixel_size": 16})).remove(0);
+    single.reset_owned(Some(6)).unwrap();
+    assert!(v.render(2).unwrap().bitwise_eq(&single.render_owned().unwrap()));
+    assert!(v.render(3).is_err());
+    v.close().unwrap();
+}

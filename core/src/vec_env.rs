@@ -10,11 +10,17 @@
 //!
 //! Seeding: `reset(Some(s))` seeds env `i` with `s + i`; automatic resets pass no seed, so each
 //! env continues its own seeded generator and a whole run is reproducible from one seed.
+//!
+//! Threads: each worker thread owns a contiguous group of envs for the vector's whole life
+//! and the calling thread steps the first group itself, so one step costs one hand-off per
+//! worker; workers poll briefly for the next job before sleeping.
 
-use crate::env::{Env, EnvGuard, EnvSpec, Info, Transition};
-use crate::tensor::{Tensor, TensorView};
+use crate::env::{Env, EnvExt, EnvGuard, EnvSpec, Info, Transition};
+use crate::tensor::{Tensor, TensorView, TensorViewMut};
 use crate::{Error, Result};
-use rayon::prelude::*;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::mpsc::{Receiver, Sender, TryRecvError, channel};
+use std::time::{Duration, Instant};
 
 /// Statistics of one finished episode.
 #[derive(Clone, Debug, PartialEq)]
@@ -50,28 +56,184 @@ impl VecStep {
 }
 
 struct Slot {
+    index: usize,
     env: EnvGuard<Box<dyn Env>>,
     episode_return: f64,
     length: u64,
 }
 
-/// N envs of one spec, stepped in lockstep with `SAME_STEP` autoreset.
+impl Slot {
+    fn reset(&mut self, seed: Option<u64>, obs: TensorViewMut<'_>) -> Result<()> {
+        self.episode_return = 0.0;
+        self.length = 0;
+        let seed = seed.map(|s| s.wrapping_add(self.index as u64));
+        self.env
+            .reset(seed, &Info::new(), obs)
+            .map(|_| ())
+            .map_err(|e| with_index(self.index, e))
+    }
+
+    /// Steps, and on an episode end copies the final observation into `fin` and resets
+    /// (`SAME_STEP`).
+    fn step(
+        &mut self,
+        action: TensorView<'_>,
+        mut obs: TensorViewMut<'_>,
+        mut fin: TensorViewMut<'_>,
+    ) -> Result<(Transition, Option<EpisodeStats>)> {
+        let i = self.index;
+        let t = self.env.step(action, obs.reborrow()).map_err(|e| with_index(i, e))?;
+        self.episode_return += t.reward;
+        self.length += 1;
+        let mut stats = None;
+        if t.done() {
+            fin.copy_from(obs.as_view())?;
+            stats = Some(EpisodeStats {
+                env_index: i,
+                episode_return: self.episode_return,
+                length: self.length,
+                terminated: t.terminated,
+            });
+            self.episode_return = 0.0;
+            self.length = 0;
+            self.env.reset(None, &Info::new(), obs).map_err(|e| with_index(i, e))?;
+        }
+        Ok((t, stats))
+    }
+}
+
+/// Work for a worker thread.
+enum Job {
+    Reset(Option<u64>),
+    Step(Vec<Tensor>),
+    Render(usize),
+    Close,
+}
+
+/// One env's results of a step done by a worker.
+struct Stepped {
+    obs: Tensor,
+    final_obs: Option<Tensor>,
+    transition: Transition,
+    stats: Option<EpisodeStats>,
+}
+
+enum Reply {
+    Reset(Result<Vec<Tensor>>),
+    Stepped(Result<Vec<Stepped>>),
+    Frame(Result<Tensor>),
+    Closed(Result<()>),
+}
+
+/// How long a worker keeps polling for the next job before it sleeps, and how long the
+/// caller polls for results. Polling avoids the cost of waking a sleeping thread, which on
+/// virtual machines can exceed the duration of a whole env step.
+const WORKER_SPIN: Duration = Duration::from_micros(300);
+const CALLER_SPIN: Duration = Duration::from_millis(20);
+
+fn recv_spin<T>(rx: &Receiver<T>, spin: Duration) -> Option<T> {
+    let start = Instant::now();
+    loop {
+        match rx.try_recv() {
+            Ok(v) => return Some(v),
+            Err(TryRecvError::Disconnected) => return None,
+            Err(TryRecvError::Empty) if start.elapsed() < spin => std::hint::spin_loop(),
+            Err(TryRecvError::Empty) => return rx.recv().ok(),
+        }
+    }
+}
+
+fn caught<T>(f: impl FnOnce() -> Result<T>) -> Result<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => Err(Error::Panic(crate::check::panic_message(p.as_ref()))),
+    }
+}
+
+/// [`caught`] for one env: a panic is reported with the env's index.
+fn caught_env<T>(i: usize, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => Err(with_index(i, Error::Panic(crate::check::panic_message(p.as_ref())))),
+    }
+}
+
+/// A thread that owns a contiguous range of the envs and steps them on request.
+struct Worker {
+    first: usize,
+    count: usize,
+    jobs: Sender<Job>,
+    replies: Receiver<Reply>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+fn worker_loop(mut slots: Vec<Slot>, space: crate::space::Space, jobs: Receiver<Job>, replies: Sender<Reply>) {
+    let mut obs: Vec<Tensor> = slots.iter().map(|_| space.zeros()).collect();
+    let mut fin: Vec<Tensor> = slots.iter().map(|_| space.zeros()).collect();
+    while let Some(job) = recv_spin(&jobs, WORKER_SPIN) {
+        let reply = match job {
+            Job::Reset(seed) => Reply::Reset(caught(|| {
+                for (slot, o) in slots.iter_mut().zip(obs.iter_mut()) {
+                    let i = slot.index;
+                    caught_env(i, || slot.reset(seed, o.view_mut()))?;
+                }
+                Ok(obs.clone())
+            })),
+            Job::Step(actions) => Reply::Stepped(caught(|| {
+                let mut out = Vec::with_capacity(slots.len());
+                for (k, slot) in slots.iter_mut().enumerate() {
+                    let i = slot.index;
+                    let (t, stats) =
+                        caught_env(i, || slot.step(actions[k].view(), obs[k].view_mut(), fin[k].view_mut()))?;
+                    let final_obs = t.done().then(|| fin[k].clone());
+                    out.push(Stepped {
+                        obs: obs[k].clone(),
+                        final_obs,
+                        transition: t,
+                        stats,
+                    });
+                }
+                Ok(out)
+            })),
+            Job::Render(k) => Reply::Frame(caught(|| slots[k].env.render_owned())),
+            Job::Close => Reply::Closed(caught(|| {
+                for s in slots.iter_mut() {
+                    let i = s.index;
+                    s.env.close().map_err(|e| with_index(i, e))?;
+                }
+                Ok(())
+            })),
+        };
+        if replies.send(reply).is_err() {
+            return;
+        }
+    }
+}
+
+/// N envs of one spec, stepped in lockstep with `SAME_STEP` autoreset. A panic in an env
+/// (on any thread) becomes an [`Error::Panic`] naming the env.
+///
+/// With `threads > 1`, the envs are split into `threads` contiguous groups: the calling
+/// thread steps the first group itself while one worker thread per other group steps its
+/// own, so results never depend on the thread count.
 pub struct VecEnv {
-    slots: Vec<Slot>,
+    local: Vec<Slot>,
+    workers: Vec<Worker>,
+    n: usize,
     spec: EnvSpec,
     obs: Tensor,
     final_obs: Tensor,
-    pool: Option<rayon::ThreadPool>,
     finished: Vec<EpisodeStats>,
 }
 
 impl VecEnv {
     /// Builds a vector env. All envs must have the same spec. `threads <= 1` steps them in
-    /// the calling thread; otherwise a pool of `threads` worker threads steps them in parallel.
+    /// the calling thread; otherwise `threads - 1` worker threads share the work with it.
     pub fn new(envs: Vec<Box<dyn Env>>, threads: usize) -> Result<Self> {
         let mut slots = Vec::with_capacity(envs.len());
-        for env in envs {
+        for (index, env) in envs.into_iter().enumerate() {
             slots.push(Slot {
+                index,
                 env: EnvGuard::new(env)?,
                 episode_return: 0.0,
                 length: 0,
@@ -89,34 +251,48 @@ impl VecEnv {
             )));
         }
         let n = slots.len();
-        let pool = if threads > 1 && n > 1 {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads.min(n))
-                .thread_name(|i| format!("wmrun-env-{i}"))
-                .build()
-                .map_err(|e| Error::other(format!("cannot start env worker threads: {e}")))?;
-            Some(pool)
-        } else {
-            None
-        };
+        let groups = threads.clamp(1, n);
+        let chunk = n.div_ceil(groups);
+        let mut rest = slots.split_off(chunk.min(n));
+        let mut workers = Vec::new();
+        while !rest.is_empty() {
+            let tail = rest.split_off(chunk.min(rest.len()));
+            let group = std::mem::replace(&mut rest, tail);
+            let (first, count) = (group[0].index, group.len());
+            let (job_tx, job_rx) = channel();
+            let (reply_tx, reply_rx) = channel();
+            let space = spec.observation_space.clone();
+            let handle = std::thread::Builder::new()
+                .name(format!("wmrun-env-{first}"))
+                .spawn(move || worker_loop(group, space, job_rx, reply_tx))
+                .map_err(|e| Error::other(format!("cannot start an env worker thread: {e}")))?;
+            workers.push(Worker {
+                first,
+                count,
+                jobs: job_tx,
+                replies: reply_rx,
+                handle: Some(handle),
+            });
+        }
         Ok(VecEnv {
             obs: spec.observation_space.zeros_batch(n),
             final_obs: spec.observation_space.zeros_batch(n),
-            slots,
+            local: slots,
+            workers,
+            n,
             spec,
-            pool,
             finished: Vec::new(),
         })
     }
 
     /// Number of envs.
     pub fn len(&self) -> usize {
-        self.slots.len()
+        self.n
     }
 
     /// Always false: a vector env has at least one env.
     pub fn is_empty(&self) -> bool {
-        self.slots.is_empty()
+        self.n == 0
     }
 
     /// The shared spec.
@@ -135,113 +311,122 @@ impl VecEnv {
         &self.final_obs
     }
 
+    fn send(&self, w: usize, job: Job) -> Result<()> {
+        self.workers[w]
+            .jobs
+            .send(job)
+            .map_err(|_| Error::other(format!("env worker thread {w} has stopped")))
+    }
+
+    fn reply(&self, w: usize) -> Result<Reply> {
+        recv_spin(&self.workers[w].replies, CALLER_SPIN)
+            .ok_or_else(|| Error::other(format!("env worker thread {w} has stopped")))
+    }
+
     /// Resets every env; env `i` gets seed `seed + i` (or no seed).
     pub fn reset(&mut self, seed: Option<u64>) -> Result<&Tensor> {
+        for w in 0..self.workers.len() {
+            self.send(w, Job::Reset(seed))?;
+        }
+        let mut first_err = None;
         let rows = self.obs.view_mut().rows_mut()?;
-        let run = |(i, (slot, row)): (usize, (&mut Slot, crate::tensor::TensorViewMut<'_>))| {
-            slot.episode_return = 0.0;
-            slot.length = 0;
-            slot.env
-                .reset(seed.map(|s| s.wrapping_add(i as u64)), &Info::new(), row)
-                .map(|_| ())
-                .map_err(|e| with_index(i, e))
-        };
-        let results: Vec<Result<()>> = match &self.pool {
-            Some(pool) => {
-                let chunk = self.slots.len().div_ceil(pool.current_num_threads());
-                pool.install(|| {
-                    self.slots
-                        .par_iter_mut()
-                        .zip(rows)
-                        .enumerate()
-                        .with_min_len(chunk)
-                        .map(run)
-                        .collect()
-                })
+        for (slot, row) in self.local.iter_mut().zip(rows) {
+            let i = slot.index;
+            if let Err(e) = caught_env(i, || slot.reset(seed, row)) {
+                first_err.get_or_insert(e);
             }
-            None => self.slots.iter_mut().zip(rows).enumerate().map(run).collect(),
-        };
-        results.into_iter().collect::<Result<()>>()?;
-        Ok(&self.obs)
+        }
+        for w in 0..self.workers.len() {
+            match self.reply(w)? {
+                Reply::Reset(Ok(obs)) => {
+                    let first = self.workers[w].first;
+                    for (k, o) in obs.iter().enumerate() {
+                        self.obs.view_mut().row_mut(first + k)?.copy_from(o.view())?;
+                    }
+                }
+                Reply::Reset(Err(e)) => {
+                    first_err.get_or_insert(e);
+                }
+                _ => return Err(Error::other("env worker answered out of turn")),
+            }
+        }
+        match first_err {
+            Some(e) => Err(e),
+            None => Ok(&self.obs),
+        }
     }
 
     /// Steps every env with its row of `actions` (`[N, ...action]`), resetting finished ones.
     pub fn step(&mut self, actions: TensorView<'_>) -> Result<VecStep> {
-        let n = self.slots.len();
+        let n = self.n;
         if actions.shape().first() != Some(&n) {
             return Err(Error::Shape(format!(
                 "actions of shape {:?} for {n} envs; the leading axis must be {n}",
                 actions.shape()
             )));
         }
-        let obs_rows = self.obs.view_mut().rows_mut()?;
-        let final_rows = self.final_obs.view_mut().rows_mut()?;
-        let run = |(i, ((slot, obs), mut fin)): (
-            usize,
-            (
-                (&mut Slot, crate::tensor::TensorViewMut<'_>),
-                crate::tensor::TensorViewMut<'_>,
-            ),
-        )|
-         -> Result<(Transition, Option<EpisodeStats>)> {
-            let mut obs = obs;
-            let action = actions.row(i)?;
-            let t = slot.env.step(action, obs.reborrow()).map_err(|e| with_index(i, e))?;
-            slot.episode_return += t.reward;
-            slot.length += 1;
-            let mut stats = None;
-            if t.done() {
-                fin.copy_from(obs.as_view())?;
-                stats = Some(EpisodeStats {
-                    env_index: i,
-                    episode_return: slot.episode_return,
-                    length: slot.length,
-                    terminated: t.terminated,
-                });
-                slot.episode_return = 0.0;
-                slot.length = 0;
-                slot.env.reset(None, &Info::new(), obs).map_err(|e| with_index(i, e))?;
-            }
-            Ok((t, stats))
-        };
-        let results: Vec<Result<(Transition, Option<EpisodeStats>)>> = match &self.pool {
-            Some(pool) => {
-                // One contiguous chunk of envs per thread: no more tasks than threads.
-                let chunk = n.div_ceil(pool.current_num_threads());
-                pool.install(|| {
-                    self.slots
-                        .par_iter_mut()
-                        .zip(obs_rows)
-                        .zip(final_rows)
-                        .enumerate()
-                        .with_min_len(chunk)
-                        .map(run)
-                        .collect()
-                })
-            }
-            None => self
-                .slots
-                .iter_mut()
-                .zip(obs_rows)
-                .zip(final_rows)
-                .enumerate()
-                .map(run)
-                .collect(),
-        };
-        let mut out = VecStep {
-            rewards: Vec::with_capacity(n),
-            terminated: Vec::with_capacity(n),
-            truncated: Vec::with_capacity(n),
-            infos: Vec::with_capacity(n),
-        };
-        for r in results {
-            let (t, stats) = r?;
-            out.rewards.push(t.reward);
-            out.terminated.push(t.terminated);
-            out.truncated.push(t.truncated);
-            out.infos.push(t.info);
-            self.finished.extend(stats);
+        for w in 0..self.workers.len() {
+            let (first, count) = (self.workers[w].first, self.workers[w].count);
+            let rows = (first..first + count)
+                .map(|i| actions.row(i).map(|r| r.to_tensor()))
+                .collect::<Result<Vec<_>>>()?;
+            self.send(w, Job::Step(rows))?;
         }
+        let mut out = VecStep {
+            rewards: vec![0.0; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            infos: vec![Info::new(); n],
+        };
+        let mut first_err = None;
+        let mut stats = Vec::new();
+        {
+            let obs_rows = self.obs.view_mut().rows_mut()?;
+            let fin_rows = self.final_obs.view_mut().rows_mut()?;
+            for ((slot, o), f) in self.local.iter_mut().zip(obs_rows).zip(fin_rows) {
+                let i = slot.index;
+                match caught_env(i, || slot.step(actions.row(i)?, o, f)) {
+                    Ok((t, s)) => {
+                        out.rewards[i] = t.reward;
+                        out.terminated[i] = t.terminated;
+                        out.truncated[i] = t.truncated;
+                        out.infos[i] = t.info;
+                        stats.extend(s);
+                    }
+                    Err(e) => {
+                        first_err.get_or_insert(e);
+                    }
+                }
+            }
+        }
+        for w in 0..self.workers.len() {
+            match self.reply(w)? {
+                Reply::Stepped(Ok(results)) => {
+                    let first = self.workers[w].first;
+                    for (k, r) in results.into_iter().enumerate() {
+                        let i = first + k;
+                        self.obs.view_mut().row_mut(i)?.copy_from(r.obs.view())?;
+                        if let Some(f) = &r.final_obs {
+                            self.final_obs.view_mut().row_mut(i)?.copy_from(f.view())?;
+                        }
+                        out.rewards[i] = r.transition.reward;
+                        out.terminated[i] = r.transition.terminated;
+                        out.truncated[i] = r.transition.truncated;
+                        out.infos[i] = r.transition.info;
+                        stats.extend(r.stats);
+                    }
+                }
+                Reply::Stepped(Err(e)) => {
+                    first_err.get_or_insert(e);
+                }
+                _ => return Err(Error::other("env worker answered out of turn")),
+            }
+        }
+        if let Some(e) = first_err {
+            return Err(e);
+        }
+        stats.sort_by_key(|s| s.env_index);
+        self.finished.extend(stats);
         Ok(out)
     }
 
@@ -252,21 +437,47 @@ impl VecEnv {
 
     /// Renders env `i`.
     pub fn render(&mut self, i: usize) -> Result<Tensor> {
-        use crate::env::EnvExt;
-        let n = self.slots.len();
-        self.slots
-            .get_mut(i)
-            .ok_or_else(|| Error::other(format!("no env {i} in a vector of {n}")))?
-            .env
-            .render_owned()
+        if i >= self.n {
+            return Err(Error::other(format!("no env {i} in a vector of {}", self.n)));
+        }
+        if i < self.local.len() {
+            return self.local[i].env.render_owned();
+        }
+        let w = self.workers.iter().position(|w| i < w.first + w.count).expect("i < n");
+        self.send(w, Job::Render(i - self.workers[w].first))?;
+        match self.reply(w)? {
+            Reply::Frame(r) => r,
+            _ => Err(Error::other("env worker answered out of turn")),
+        }
     }
 
     /// Closes every env.
     pub fn close(&mut self) -> Result<()> {
-        for (i, s) in self.slots.iter_mut().enumerate() {
+        for s in self.local.iter_mut() {
+            let i = s.index;
             s.env.close().map_err(|e| with_index(i, e))?;
         }
+        for w in 0..self.workers.len() {
+            self.send(w, Job::Close)?;
+            match self.reply(w)? {
+                Reply::Closed(r) => r?,
+                _ => return Err(Error::other("env worker answered out of turn")),
+            }
+        }
         Ok(())
+    }
+}
+
+impl Drop for VecEnv {
+    fn drop(&mut self) {
+        for w in &mut self.workers {
+            // Closing the job channel ends the worker's loop.
+            let (dead, _) = channel();
+            drop(std::mem::replace(&mut w.jobs, dead));
+            if let Some(h) = w.handle.take() {
+                let _ = h.join();
+            }
+        }
     }
 }
 
