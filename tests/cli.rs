@@ -193,6 +193,8 @@ fn check_exits_nonzero_on_a_broken_plugin_and_zero_on_a_good_one() {
     assert!(out.contains("all checks passed"), "{out}");
     let out = run_ok(&["check", "random", "--env", "reach"]);
     assert!(out.contains("all checks passed"), "{out}");
+    let out = run_ok(&["check", "dream:reach", "--set", "world_model=\"linear\""]);
+    assert!(out.contains("all checks passed"), "{out}");
 }
 
 #[test]
@@ -286,6 +288,45 @@ fn collect_then_train_wm_writes_checkpoint_metrics_and_pictures() {
     );
     assert!(std::fs::read(run.join("dream.gif")).unwrap().starts_with(b"GIF89a"));
     assert!(run.join("world_model.ckpt").exists());
+
+    // The trained model as an env: `dream:reach` passes the conformance suite, render included.
+    let ckpt = format!("checkpoint={:?}", run.join("world_model.ckpt").to_str().unwrap());
+    let out = run_ok(&[
+        "check",
+        "dream:reach",
+        "--set",
+        "base.observation=pixels",
+        "--set",
+        "base.pixel_size=64",
+        "--set",
+        "world_model_config.latent_dim=4",
+        "--set",
+        "world_model_config.hidden=16",
+        "--set",
+        &ckpt,
+        "--set",
+        "max_steps=30",
+    ]);
+    assert!(
+        out.contains("all checks passed") && out.contains("ok    render"),
+        "{out}"
+    );
+    // A checkpoint of another shape is a clear error, not a crash.
+    let res = wmrun()
+        .args([
+            "check",
+            "dream:reach",
+            "--set",
+            "base.observation=pixels",
+            "--set",
+            "base.pixel_size=64",
+            "--set",
+            &ckpt,
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(res.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&res.stdout).contains("latent_dim is 4 in the checkpoint but 32"));
 
     let last = wm_core::dataset::chunk_paths(&data).unwrap().pop().unwrap();
     let bytes = std::fs::read(&last).unwrap();

@@ -87,12 +87,15 @@ fn every_builtin_plugin_passes_from_its_cdylib() {
     for lib in libs {
         r.load_library(&cdylib(lib)).unwrap();
     }
-    let builtin_names: Vec<(PluginKind, String)> = Registry::builtin()
-        .entries()
-        .iter()
-        .map(|e| (e.kind, e.name.clone()))
-        .collect();
-    let loaded: Vec<(PluginKind, String)> = r.entries().iter().map(|e| (e.kind, e.name.clone())).collect();
+    // `dream:` is the host's own family (it builds on the other plugins), not a library's.
+    let names = |r: &Registry| -> Vec<(PluginKind, String)> {
+        r.entries()
+            .iter()
+            .filter(|e| e.name != "dream:")
+            .map(|e| (e.kind, e.name.clone()))
+            .collect()
+    };
+    let (builtin_names, loaded) = (names(&Registry::builtin()), names(&r));
     assert_eq!(
         loaded, builtin_names,
         "the cdylibs provide the same plugins under the same names"

@@ -11,6 +11,7 @@ pub mod bench;
 pub mod collect;
 pub mod config;
 pub mod curve;
+pub mod dream;
 pub mod eval;
 pub mod pictures;
 pub mod registry;

@@ -52,6 +52,8 @@ impl std::fmt::Display for Origin {
 enum Source {
     Static(&'static StaticPlugin),
     Dynamic(PluginHandle),
+    /// The `dream:` family, holding the registry it builds base envs and world models from.
+    Dream(Box<Registry>),
 }
 
 /// One registered plugin.
@@ -87,6 +89,7 @@ impl Entry {
         match &self.source {
             Source::Static(p) => (p.resolve_config)(config),
             Source::Dynamic(h) => h.resolve_config(config),
+            Source::Dream(_) => wm_core::plugin::resolve_config::<crate::dream::DreamConfig>(config),
         }
     }
 
@@ -98,6 +101,7 @@ impl Entry {
                 ..
             }) => f(config),
             Source::Dynamic(h) => h.create_env(config),
+            Source::Dream(r) => Ok(Box::new(crate::dream::DreamEnv::new(r, config)?)),
             Source::Static(_) => Err(self.wrong_kind(PluginKind::Env)),
         }
     }
@@ -110,7 +114,7 @@ impl Entry {
                 ..
             }) => f(config, context),
             Source::Dynamic(h) => h.create_policy(config, context),
-            Source::Static(_) => Err(self.wrong_kind(PluginKind::Policy)),
+            Source::Static(_) | Source::Dream(_) => Err(self.wrong_kind(PluginKind::Policy)),
         }
     }
 
@@ -122,7 +126,7 @@ impl Entry {
                 ..
             }) => f(config, context),
             Source::Dynamic(h) => h.create_world_model(config, context),
-            Source::Static(_) => Err(self.wrong_kind(PluginKind::WorldModel)),
+            Source::Static(_) | Source::Dream(_) => Err(self.wrong_kind(PluginKind::WorldModel)),
         }
     }
 
@@ -157,6 +161,7 @@ impl Registry {
                 source: Source::Static(p),
             });
         }
+        r.refresh_dream();
         r
     }
 
@@ -220,7 +225,23 @@ impl Registry {
             self.entries.push(e.clone());
             added.push(e);
         }
+        self.refresh_dream();
         Ok(added)
+    }
+
+    /// (Re)registers the `dream:` env family last, over a snapshot of every other plugin, so a
+    /// dream can be made of any env and any world model known at that point.
+    fn refresh_dream(&mut self) {
+        self.entries.retain(|e| !matches!(e.source, Source::Dream(_)));
+        let snapshot = Box::new(self.clone());
+        self.entries.push(Entry {
+            kind: PluginKind::Env,
+            name: "dream:".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+            description: "a world model as an env: dream:<env> steps in latent space".into(),
+            origin: Origin::BuiltIn,
+            source: Source::Dream(snapshot),
+        });
     }
 
     /// Every entry, built-ins first.
