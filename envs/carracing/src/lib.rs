@@ -261,7 +261,7 @@ impl CarRacing {
         cfg.validate()?;
         let s = cfg.frame_size;
         let k = cfg.frame_stack as usize;
-        // A placeholder episode (so render() before reset draws something) from a generator of
+        // An initial episode (so render() before reset draws something) from a generator of
         // its own: the env's generator is untouched until the first reset.
         let track = Track::generate(&mut ChaCha8Rng::seed_from_u64(cfg.seed));
         let p0 = track.points[0];
