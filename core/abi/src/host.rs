@@ -262,11 +262,13 @@ impl PluginHandle {
             poisoned: None,
             spec: None,
         };
-        let mut out = Vec::new();
-        let sink = vec_sink(&mut out);
-        let spec_fn = vt.spec.expect("checked above");
-        env.call(|err| unsafe { spec_fn(inst, &sink, err) })?;
-        env.spec = Some(parse_json(&out, "env spec", &self.name)?);
+        env.spec = Some(read_spec(
+            &mut env,
+            vt.spec.expect("checked above"),
+            inst,
+            "env spec",
+            &self.name,
+        )?);
         Ok(Box::new(env))
     }
 
@@ -289,11 +291,13 @@ impl PluginHandle {
             poisoned: None,
             spec: None,
         };
-        let spec_fn = vt.spec.expect("checked above");
-        let mut out = Vec::new();
-        let sink = vec_sink(&mut out);
-        p.call(|err| unsafe { spec_fn(inst, &sink, err) })?;
-        p.spec = Some(parse_json(&out, "policy spec", &self.name)?);
+        p.spec = Some(read_spec(
+            &mut p,
+            vt.spec.expect("checked above"),
+            inst,
+            "policy spec",
+            &self.name,
+        )?);
         Ok(Box::new(p))
     }
 
@@ -324,11 +328,13 @@ impl PluginHandle {
             poisoned: None,
             spec: None,
         };
-        let spec_fn = vt.spec.expect("checked above");
-        let mut out = Vec::new();
-        let sink = vec_sink(&mut out);
-        w.call(|err| unsafe { spec_fn(inst, &sink, err) })?;
-        w.spec = Some(parse_json(&out, "world-model spec", &self.name)?);
+        w.spec = Some(read_spec(
+            &mut w,
+            vt.spec.expect("checked above"),
+            inst,
+            "world-model spec",
+            &self.name,
+        )?);
         Ok(Box::new(w))
     }
 }
@@ -348,6 +354,23 @@ trait Poisonable {
         }
         r
     }
+}
+
+/// The `spec` function every table starts with.
+type SpecFn = unsafe extern "C" fn(*mut c_void, *const WmSink, *const WmSink) -> i32;
+
+/// Calls an instance's `spec` function (through its poisoning guard) and parses the JSON.
+fn read_spec<T: serde::de::DeserializeOwned>(
+    target: &mut impl Poisonable,
+    f: SpecFn,
+    inst: *mut c_void,
+    what: &str,
+    plugin: &str,
+) -> Result<T> {
+    let mut out = Vec::new();
+    let sink = vec_sink(&mut out);
+    target.call(|err| unsafe { f(inst, &sink, err) })?;
+    parse_json(&out, what, plugin)
 }
 
 fn unsupported(name: &str, what: &str) -> Error {
