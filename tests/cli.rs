@@ -25,6 +25,7 @@ fn metrics_without_timing(dir: &Path) -> Vec<serde_json::Value> {
             let m = v.as_object_mut().unwrap();
             m.remove("wall_time_s");
             m.remove("steps_per_sec");
+            m.retain(|k, _| !k.starts_with("time/"));
             v
         })
         .collect()
@@ -98,9 +99,12 @@ fn train_then_eval_writes_a_complete_run_directory() {
             .unwrap()
             .starts_with("<svg")
     );
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest, "iter-00000016");
     for f in ["policy.ckpt", "world_model.ckpt", "trainer.json"] {
-        assert!(run.join("checkpoints").join(f).exists(), "{f}");
+        assert!(run.join("checkpoints").join(&latest).join(f).exists(), "{f}");
     }
+    assert!(run.join("tensorboard").read_dir().unwrap().next().is_some());
     let gif = dir.path().join("episode.gif");
     let out = run_ok(&[
         "eval",
@@ -348,4 +352,148 @@ fn collect_then_train_wm_writes_checkpoint_metrics_and_pictures() {
         "{err}"
     );
     assert!(wm_core::dataset::read_chunk(&wm_core::dataset::chunk_paths(&data).unwrap()[0]).is_ok());
+}
+
+#[test]
+fn train_wm_resume_continues_the_saved_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let d = data.to_str().unwrap();
+    run_ok(&[
+        "collect",
+        "--env",
+        "reach",
+        "--episodes",
+        "6",
+        "--chunk-episodes",
+        "3",
+        "--out",
+        d,
+        "--set",
+        "env.observation=pixels",
+        "--set",
+        "env.pixel_size=64",
+        "--set",
+        "env.max_steps=12",
+    ]);
+    let train = |run: &Path, rnn_epochs: &str, resume: bool| {
+        let mut args = vec![
+            "train-wm",
+            "--data",
+            d,
+            "--out",
+            run.to_str().unwrap(),
+            "--seq-len",
+            "4",
+            "--batch",
+            "4",
+            "--vae-epochs",
+            "2",
+            "--rnn-epochs",
+            rnn_epochs,
+            "--patience",
+            "5",
+            "--set",
+            "latent_dim=4",
+            "--set",
+            "hidden=16",
+            "--set",
+            "vae_batch=8",
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        wmrun().args(&args).output().unwrap()
+    };
+    let ok = |out: std::process::Output| {
+        assert!(
+            out.status.success(),
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let log = |run: &Path| std::fs::read_to_string(run.join("train_wm.jsonl")).unwrap();
+    let epochs = |text: &str| -> Vec<(String, u64)> {
+        text.lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (v["phase"].as_str().unwrap().to_string(), v["epoch"].as_u64().unwrap())
+            })
+            .collect()
+    };
+    let files = |run: &Path| -> std::collections::BTreeMap<String, Vec<u8>> {
+        std::fs::read_dir(run)
+            .unwrap()
+            .map(|e| {
+                let e = e.unwrap();
+                (
+                    e.file_name().to_string_lossy().into_owned(),
+                    std::fs::read(e.path()).unwrap(),
+                )
+            })
+            .collect()
+    };
+    let rep = |e: u64| ("representation".to_string(), e);
+    let dyn_ = |e: u64| ("dynamics".to_string(), e);
+
+    // Two epochs of each phase, then resumed with four dynamics epochs in all.
+    let a = dir.path().join("a");
+    ok(train(&a, "2", false));
+    let before = log(&a);
+    assert_eq!(epochs(&before), [rep(1), rep(2), dyn_(1), dyn_(2)]);
+    let last: serde_json::Value = serde_json::from_str(before.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        last["improved"], true,
+        "this seeded run's last epoch improves, so the checkpoint holds its final weights (else pick other settings)"
+    );
+    let reconstructions = std::fs::read(a.join("reconstructions.png")).unwrap();
+    ok(train(&a, "4", true));
+    let after = log(&a);
+    assert!(
+        after.starts_with(&before),
+        "the lines already written stay:\n{before}\n---\n{after}"
+    );
+    assert_eq!(
+        epochs(&after),
+        [rep(1), rep(2), dyn_(1), dyn_(2), dyn_(3), dyn_(4)],
+        "the epochs continue, the finished representation phase is not redone"
+    );
+    assert_eq!(std::fs::read(a.join("reconstructions.png")).unwrap(), reconstructions);
+    assert!(std::fs::read(a.join("dream.gif")).unwrap().starts_with(b"GIF89a"));
+    // Resuming loaded the saved weights and optimiser state: the same run in one go logs the same.
+    let b = dir.path().join("b");
+    ok(train(&b, "4", false));
+    assert_eq!(after, log(&b), "resumed (left) and uninterrupted (right) runs differ");
+    // Nothing left to do: nothing is trained or logged.
+    ok(train(&a, "4", true));
+    assert_eq!(log(&a), after);
+
+    // A corrupt checkpoint is a clear error and every file stays as it was.
+    std::fs::write(a.join("world_model.ckpt"), b"not a checkpoint").unwrap();
+    let kept = files(&a);
+    let out = train(&a, "6", true);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(a.join("world_model.ckpt").to_str().unwrap())
+            && err.contains("not a readable safetensors checkpoint"),
+        "{err}"
+    );
+    assert!(files(&a) == kept, "files changed by a failed resume");
+    // So is a missing one (rather than going on from a fresh model).
+    std::fs::remove_file(a.join("world_model.ckpt")).unwrap();
+    let kept = files(&a);
+    let out = train(&a, "6", true);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("cannot resume") && err.contains("world_model.ckpt"),
+        "{err}"
+    );
+    assert!(files(&a) == kept, "files changed by a failed resume");
+    // And a directory without a saved state cannot be resumed.
+    let out = train(&dir.path().join("none"), "2", true);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("train_wm_state.json"));
 }

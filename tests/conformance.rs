@@ -66,9 +66,15 @@ fn every_builtin_plugin_passes_statically() {
     let failures: Vec<String> = r
         .entries()
         .iter()
-        .flat_map(|e| check_entry(e, &default_spaces()))
+        .flat_map(|e| check_entry(e, &policy_spaces()))
         .collect();
     assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// Vector inputs and 64x64 frames (for pixel policies such as `ppo-pixels`), each with Box
+/// and Discrete actions.
+fn policy_spaces() -> Vec<(wm_core::Space, wm_core::Space)> {
+    default_world_model_spaces()
 }
 
 #[test]
@@ -80,6 +86,7 @@ fn every_builtin_plugin_passes_from_its_cdylib() {
         "wm_policy_random_cdylib",
         "wm_linear_wm_cdylib",
         "wm_vae_mdnrnn_cdylib",
+        "wm_ppo_cdylib",
     ];
     if cfg!(feature = "python") {
         libs.push("wm_env_gym_cdylib");
@@ -87,11 +94,12 @@ fn every_builtin_plugin_passes_from_its_cdylib() {
     for lib in libs {
         r.load_library(&cdylib(lib)).unwrap();
     }
-    // `dream:` is the host's own family (it builds on the other plugins), not a library's.
+    // `dream:` is the host's own family (it builds on the other plugins), not a library's;
+    // `zenoh:` is linked into the binary only (no cdylib, so zenoh is built once).
     let names = |r: &Registry| -> Vec<(PluginKind, String)> {
         r.entries()
             .iter()
-            .filter(|e| e.name != "dream:")
+            .filter(|e| e.name != "dream:" && e.name != "zenoh:")
             .map(|e| (e.kind, e.name.clone()))
             .collect()
     };
@@ -103,7 +111,7 @@ fn every_builtin_plugin_passes_from_its_cdylib() {
     let failures: Vec<String> = r
         .entries()
         .iter()
-        .flat_map(|e| check_entry(e, &default_spaces()))
+        .flat_map(|e| check_entry(e, &policy_spaces()))
         .collect();
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }

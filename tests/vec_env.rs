@@ -124,3 +124,64 @@ fn rendering_reaches_envs_on_worker_threads() {
     assert!(v.render(3).is_err());
     v.close().unwrap();
 }
+
+/// Episode-seed mode: a vector rebuilt with `VecEnv::resume` from each env's episode index
+/// and the actions of its current episode continues exactly like the original, on 1 and 2
+/// threads, across automatic resets (carracing, whose episodes depend on their seed).
+#[test]
+fn resume_from_replays_continues_exactly() {
+    use wm_core::vec_env::Replay;
+    let r = Registry::builtin();
+    let e = r.find(PluginKind::Env, "carracing").unwrap();
+    let cfg = serde_json::json!({"observation": "vector", "max_steps": 7});
+    let make = |n: usize| (0..n).map(|_| e.make_env(&cfg).unwrap()).collect::<Vec<_>>();
+    let action = |t: usize, i: usize| Tensor::vector(vec![((t * 7 + i * 3) % 5) as f32 / 2.5 - 1.0, 0.6, 0.0]);
+    for threads in [1, 2] {
+        let n = 3;
+        let mut a = VecEnv::with_episode_seeds(make(n), threads).unwrap();
+        a.reset(Some(11)).unwrap();
+        let mut replays: Vec<Replay> = (0..n)
+            .map(|_| Replay {
+                episode: 0,
+                actions: vec![],
+            })
+            .collect();
+        let batch = |t: usize| {
+            let rows: Vec<Tensor> = (0..n).map(|i| action(t, i)).collect();
+            Tensor::stack(&rows.iter().map(|x| x.view()).collect::<Vec<_>>()).unwrap()
+        };
+        for t in 0..17 {
+            let s = a.step(batch(t).view()).unwrap();
+            for (i, rep) in replays.iter_mut().enumerate() {
+                if s.done(i) {
+                    rep.episode += 1;
+                    rep.actions.clear();
+                } else {
+                    rep.actions.push(action(t, i));
+                }
+            }
+        }
+        a.drain_episodes();
+        let mut b = VecEnv::resume(make(n), threads, 11, &replays).unwrap();
+        assert!(b.diverged().is_empty());
+        assert!(a.observations().bitwise_eq(b.observations()), "threads {threads}");
+        for t in 17..40 {
+            let sa = a.step(batch(t).view()).unwrap();
+            let sb = b.step(batch(t).view()).unwrap();
+            assert_eq!(sa.rewards, sb.rewards, "step {t}");
+            assert!(a.observations().bitwise_eq(b.observations()), "step {t}");
+        }
+        assert_eq!(a.drain_episodes(), b.drain_episodes());
+    }
+}
+
+/// In episode-seed mode episodes differ from each other and do not depend on the thread count.
+#[test]
+fn episode_seeds_differ_per_env_and_episode() {
+    use wm_core::vec_env::episode_seed;
+    let s: std::collections::BTreeSet<u64> = (0..4)
+        .flat_map(|i| (0..4).map(move |k| episode_seed(5, i, k)))
+        .collect();
+    assert_eq!(s.len(), 16);
+    assert_ne!(episode_seed(5, 0, 0), episode_seed(6, 0, 0));
+}

@@ -10,6 +10,10 @@
 //!
 //! Seeding: `reset(Some(s))` seeds env `i` with `s + i`; automatic resets pass no seed, so each
 //! env continues its own seeded generator and a whole run is reproducible from one seed.
+//! With [`VecEnv::with_episode_seeds`] every reset is seeded instead: episode `k` of env `i`
+//! starts from [`episode_seed`]`(s, i, k)`, so any episode can be recreated on its own by
+//! resetting with its seed and replaying its actions — which is how [`VecEnv::resume`]
+//! brings a vector back to the exact mid-episode state of a checkpoint.
 //!
 //! Threads: each worker thread owns a contiguous group of envs for the vector's whole life
 //! and the calling thread steps the first group itself, so one step costs one hand-off per
@@ -55,18 +59,55 @@ impl VecStep {
     }
 }
 
+/// The seed of episode `episode` of env `env` in a vector seeded with `base` in
+/// episode-seed mode ([`VecEnv::with_episode_seeds`]): a SplitMix64 mix of the three.
+pub fn episode_seed(base: u64, env: usize, episode: u64) -> u64 {
+    let mut z = base ^ (env as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ episode.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Where one env of a vector stood at a checkpoint: which episode it was in (in
+/// episode-seed mode) and the actions taken in that episode so far.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Replay {
+    /// The episode index `k` (0 for the first episode after the seeded reset).
+    pub episode: u64,
+    /// The actions of episode `k` so far, in order.
+    pub actions: Vec<Tensor>,
+}
+
 struct Slot {
     index: usize,
     env: EnvGuard<Box<dyn Env>>,
     episode_return: f64,
     length: u64,
+    /// Episode-seed mode: the base seed (set by the seeded reset) and the episode index.
+    episode_seeds: Option<(u64, u64)>,
 }
 
 impl Slot {
+    /// The seed of the next reset: `seed` (a seeded reset of the whole vector) or, in
+    /// episode-seed mode, the next episode's derived seed.
+    fn next_seed(&mut self, seed: Option<u64>) -> Option<u64> {
+        match (&mut self.episode_seeds, seed) {
+            (Some(es), Some(base)) => {
+                *es = (base, 0);
+                Some(episode_seed(base, self.index, 0))
+            }
+            (Some(es), None) => {
+                es.1 += 1;
+                Some(episode_seed(es.0, self.index, es.1))
+            }
+            (None, s) => s.map(|s| s.wrapping_add(self.index as u64)),
+        }
+    }
+
     fn reset(&mut self, seed: Option<u64>, obs: TensorViewMut<'_>) -> Result<()> {
         self.episode_return = 0.0;
         self.length = 0;
-        let seed = seed.map(|s| s.wrapping_add(self.index as u64));
+        let seed = self.next_seed(seed);
         self.env
             .reset(seed, &Info::new(), obs)
             .map(|_| ())
@@ -96,7 +137,8 @@ impl Slot {
             });
             self.episode_return = 0.0;
             self.length = 0;
-            self.env.reset(None, &Info::new(), obs).map_err(|e| with_index(i, e))?;
+            let seed = self.next_seed(None);
+            self.env.reset(seed, &Info::new(), obs).map_err(|e| with_index(i, e))?;
         }
         Ok((t, stats))
     }
@@ -167,8 +209,13 @@ struct Worker {
     handle: Option<std::thread::JoinHandle<()>>,
 }
 
-fn worker_loop(mut slots: Vec<Slot>, space: crate::space::Space, jobs: Receiver<Job>, replies: Sender<Reply>) {
-    let mut obs: Vec<Tensor> = slots.iter().map(|_| space.zeros()).collect();
+fn worker_loop(
+    mut slots: Vec<Slot>,
+    space: crate::space::Space,
+    mut obs: Vec<Tensor>,
+    jobs: Receiver<Job>,
+    replies: Sender<Reply>,
+) {
     let mut fin: Vec<Tensor> = slots.iter().map(|_| space.zeros()).collect();
     while let Some(job) = recv_spin(&jobs, WORKER_SPIN) {
         let reply = match job {
@@ -224,12 +271,50 @@ pub struct VecEnv {
     obs: Tensor,
     final_obs: Tensor,
     finished: Vec<EpisodeStats>,
+    diverged: Vec<usize>,
 }
 
 impl VecEnv {
     /// Builds a vector env. All envs must have the same spec. `threads <= 1` steps them in
     /// the calling thread; otherwise `threads - 1` worker threads share the work with it.
     pub fn new(envs: Vec<Box<dyn Env>>, threads: usize) -> Result<Self> {
+        Self::build(envs, threads, None, None)
+    }
+
+    /// [`VecEnv::new`] in episode-seed mode: after `reset(Some(s))`, every episode `k` of
+    /// env `i` (the first and every automatic reset) starts from [`episode_seed`]`(s, i, k)`.
+    pub fn with_episode_seeds(envs: Vec<Box<dyn Env>>, threads: usize) -> Result<Self> {
+        Self::build(envs, threads, Some(0), None)
+    }
+
+    /// An episode-seed-mode vector brought back to where a checkpoint left it: env `i` is
+    /// reset with the seed of episode `replays[i].episode` under `base` and steps through
+    /// `replays[i].actions`, which gives the exact state of a deterministic env (observation,
+    /// return and length so far). No reset is needed afterwards. If an env ends its episode
+    /// during the replay (it is not deterministic), it is reset as usual and its replay
+    /// stops there; [`VecEnv::diverged`] says which.
+    pub fn resume(envs: Vec<Box<dyn Env>>, threads: usize, base: u64, replays: &[Replay]) -> Result<Self> {
+        if replays.len() != envs.len() {
+            return Err(Error::other(format!(
+                "{} replays for {} envs: the checkpoint was made with another number of envs",
+                replays.len(),
+                envs.len()
+            )));
+        }
+        Self::build(envs, threads, Some(base), Some(replays))
+    }
+
+    /// The envs whose replay in [`VecEnv::resume`] ended early (not deterministic).
+    pub fn diverged(&self) -> &[usize] {
+        &self.diverged
+    }
+
+    fn build(
+        envs: Vec<Box<dyn Env>>,
+        threads: usize,
+        episode_seeds: Option<u64>,
+        replays: Option<&[Replay]>,
+    ) -> Result<Self> {
         let mut slots = Vec::with_capacity(envs.len());
         for (index, env) in envs.into_iter().enumerate() {
             slots.push(Slot {
@@ -237,6 +322,7 @@ impl VecEnv {
                 env: EnvGuard::new(env)?,
                 episode_return: 0.0,
                 length: 0,
+                episode_seeds: episode_seeds.map(|b| (b, 0)),
             });
         }
         let spec = slots
@@ -251,6 +337,27 @@ impl VecEnv {
             )));
         }
         let n = slots.len();
+        let mut obs = spec.observation_space.zeros_batch(n);
+        let mut final_obs = spec.observation_space.zeros_batch(n);
+        let mut diverged = Vec::new();
+        if let (Some(replays), Some(base)) = (replays, episode_seeds) {
+            let obs_rows = obs.view_mut().rows_mut()?;
+            let fin_rows = final_obs.view_mut().rows_mut()?;
+            for (((slot, r), mut o), mut f) in slots.iter_mut().zip(replays).zip(obs_rows).zip(fin_rows) {
+                let i = slot.index;
+                slot.episode_seeds = Some((base, r.episode));
+                slot.env
+                    .reset(Some(episode_seed(base, i, r.episode)), &Info::new(), o.reborrow())
+                    .map_err(|e| with_index(i, e))?;
+                for a in &r.actions {
+                    let (t, _) = caught_env(i, || slot.step(a.view(), o.reborrow(), f.reborrow()))?;
+                    if t.done() {
+                        diverged.push(i);
+                        break;
+                    }
+                }
+            }
+        }
         let groups = threads.clamp(1, n);
         let chunk = n.div_ceil(groups);
         let mut rest = slots.split_off(chunk.min(n));
@@ -262,9 +369,12 @@ impl VecEnv {
             let (job_tx, job_rx) = channel();
             let (reply_tx, reply_rx) = channel();
             let space = spec.observation_space.clone();
+            let start: Vec<Tensor> = (first..first + count)
+                .map(|i| obs.view().row(i).map(|r| r.to_tensor()))
+                .collect::<Result<_>>()?;
             let handle = std::thread::Builder::new()
                 .name(format!("wmrun-env-{first}"))
-                .spawn(move || worker_loop(group, space, job_rx, reply_tx))
+                .spawn(move || worker_loop(group, space, start, job_rx, reply_tx))
                 .map_err(|e| Error::other(format!("cannot start an env worker thread: {e}")))?;
             workers.push(Worker {
                 first,
@@ -275,8 +385,9 @@ impl VecEnv {
             });
         }
         Ok(VecEnv {
-            obs: spec.observation_space.zeros_batch(n),
-            final_obs: spec.observation_space.zeros_batch(n),
+            obs,
+            final_obs,
+            diverged,
             local: slots,
             workers,
             n,

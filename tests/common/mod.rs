@@ -68,3 +68,15 @@ pub fn run_c_program(src: &str, out_dir: &Path) -> String {
 pub fn wmrun() -> Command {
     Command::new(env!("CARGO_BIN_EXE_wmrun"))
 }
+
+/// Runs `wmrun` with `args`, asserting success (the output is shown on failure); returns stdout.
+pub fn run_ok<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String {
+    let out = wmrun().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "wmrun {args:?} failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}

@@ -48,6 +48,35 @@ pub struct RunSection {
     pub return_window: usize,
     /// Show a progress bar (turned off automatically when stderr is not a terminal). Default true.
     pub progress: bool,
+    /// Apply the presets of the policy and env (see [`crate::presets`]) under this config.
+    /// Default true; a run directory's `config.toml` has them applied already and says false.
+    pub presets: bool,
+    /// Load this world-model checkpoint before training (skips pretraining). Default none.
+    pub world_model_checkpoint: Option<String>,
+    /// Brownian episodes recorded to pretrain the world model before PPO (0 = no
+    /// pretraining). Default 0 (the `ppo-latent` preset on pixel envs sets it).
+    pub pretrain_episodes: usize,
+    /// Most epochs of the VAE in pretraining (paper: one). Default 1.
+    pub pretrain_vae_epochs: usize,
+    /// Most epochs of the LSTM in pretraining (paper: one). Default 1.
+    pub pretrain_rnn_epochs: usize,
+    /// Steps per training sequence of the world model (pretraining and updates). Default 32.
+    pub world_model_seq_len: usize,
+    /// Sequences per world-model batch. Default 16.
+    pub world_model_batch: usize,
+    /// PPO on imagined rollouts in the world model as well. Default false (the
+    /// `ppo-latent` preset with a world model sets it).
+    pub imagination: bool,
+    /// Steps of an imagined rollout (the critic's value is added at the horizon). Default 10.
+    pub imagination_horizon: usize,
+    /// Imagined rollouts per iteration, each from a real state of the last rollout. Default 64.
+    pub imagination_starts: usize,
+    /// Temperature of the next-latent sampling in imagination. Default 1.0.
+    pub imagination_temperature: f64,
+    /// Predicted done probability above which an imagined episode terminates. Default 0.5.
+    pub imagination_done_threshold: f64,
+    /// Write TensorBoard event files into `<run>/tensorboard`. Default true.
+    pub tensorboard: bool,
 }
 
 impl Default for RunSection {
@@ -64,6 +93,19 @@ impl Default for RunSection {
             checkpoint_every: 10,
             return_window: 100,
             progress: true,
+            presets: true,
+            world_model_checkpoint: None,
+            pretrain_episodes: 0,
+            pretrain_vae_epochs: 1,
+            pretrain_rnn_epochs: 1,
+            world_model_seq_len: 32,
+            world_model_batch: 16,
+            imagination: false,
+            imagination_horizon: 10,
+            imagination_starts: 64,
+            imagination_temperature: 1.0,
+            imagination_done_threshold: 0.5,
+            tensorboard: true,
         }
     }
 }
@@ -75,6 +117,10 @@ impl RunSection {
             ("rollout_steps", self.rollout_steps),
             ("env_threads", self.env_threads),
             ("return_window", self.return_window),
+            ("world_model_seq_len", self.world_model_seq_len),
+            ("world_model_batch", self.world_model_batch),
+            ("imagination_horizon", self.imagination_horizon),
+            ("imagination_starts", self.imagination_starts),
         ];
         for (k, v) in positive {
             if v == 0 {
@@ -83,6 +129,12 @@ impl RunSection {
         }
         if self.total_steps == 0 {
             return Err(Error::config("run.total_steps", "must be at least 1"));
+        }
+        if !(self.imagination_temperature.is_finite() && self.imagination_temperature > 0.0) {
+            return Err(Error::config("run.imagination_temperature", "must be > 0"));
+        }
+        if !(0.0..=1.0).contains(&self.imagination_done_threshold) {
+            return Err(Error::config("run.imagination_done_threshold", "must be in [0, 1]"));
         }
         Ok(())
     }
@@ -153,6 +205,18 @@ pub fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Res
     Ok(())
 }
 
+/// Deep-merges `top` over `base` (keys of `top` win; tables merge).
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 fn toml_to_json(v: toml::Value) -> Json {
     serde_json::to_value(v).unwrap_or(Json::Null)
 }
@@ -201,6 +265,29 @@ impl RunConfig {
                 .split_once('=')
                 .ok_or_else(|| Error::config(s.as_str(), "--set wants key=value"))?;
             set_dotted(&mut table, k.trim(), parse_value(v.trim()))?;
+        }
+        let presets_on = match table.get("run").and_then(|r| r.get("presets")) {
+            None => true,
+            Some(toml::Value::Boolean(b)) => *b,
+            Some(_) => return Err(Error::config("run.presets", "must be true or false")),
+        };
+        if presets_on {
+            let name = |section: &str, o: &Option<String>| {
+                o.clone().or_else(|| {
+                    table
+                        .get(section)
+                        .and_then(|t| t.get("name"))
+                        .and_then(|n| n.as_str())
+                        .map(String::from)
+                })
+            };
+            let (env, policy) = (name("env", &o.env), name("policy", &o.policy));
+            let wm_chosen = o.world_model.is_some() || table.get("world_model").is_some();
+            if let (Some(env), Some(policy)) = (env, policy) {
+                let mut base = crate::presets::preset(&env, &policy, wm_chosen);
+                merge(&mut base, table);
+                table = base;
+            }
         }
         if let Some(k) = table.keys().find(|k| !SECTIONS.contains(&k.as_str())) {
             return Err(Error::config(

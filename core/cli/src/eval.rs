@@ -53,7 +53,7 @@ pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<E
     config.run.env_threads = 1;
     let (venv, mut agent) = build(registry, &mut config, 1)?;
     drop(venv);
-    agent.load(&run_dir.join("checkpoints"))?;
+    agent.load(&crate::train::latest_checkpoint(run_dir)?)?;
     let (entry, env_config) = registry.lookup(wm_core::PluginKind::Env, &config.env.name, &config.env.config)?;
     let mut env = wm_core::EnvGuard::new(entry.make_env(&env_config)?)?;
     let mut report = EvalReport {

@@ -14,6 +14,8 @@ pub mod curve;
 pub mod dream;
 pub mod eval;
 pub mod pictures;
+pub mod presets;
 pub mod registry;
+pub mod serve;
 pub mod train;
 pub mod train_wm;

@@ -46,6 +46,8 @@ enum Command {
     /// Train a world model on a dataset: the VAE, then the LSTM, with held-out early stopping.
     #[command(name = "train-wm")]
     TrainWm(TrainWmArgs),
+    /// Serve an env over zenoh as a simulator that `--env zenoh:NAME` drives (docs/PROTOCOL.md).
+    Serve(wmrun::serve::ServeArgs),
 }
 
 #[derive(Args, Debug)]
@@ -149,6 +151,10 @@ struct TrainArgs {
     /// Override a config key, e.g. `--set run.seed=3 --set env.discrete=true` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
+    /// Continue the run in this directory from its last checkpoint (its config.toml is used;
+    /// `--set run.total_steps=N` trains it further).
+    #[arg(long, value_name = "RUN_DIR")]
+    resume: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -277,6 +283,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Check(a)) => check(&cli.plugins, a),
+        Some(Command::Serve(a)) => wmrun::serve::serve(&registry()?, a),
         Some(Command::Config(a)) => {
             let overrides = Overrides {
                 env: a.env,
@@ -401,8 +408,43 @@ fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
         world_model: a.world_model,
         sets: a.sets,
     };
-    let config = RunConfig::load(a.config.as_deref(), &overrides)?;
-    let s = wmrun::train::train(registry, config)?;
+    let s = match &a.resume {
+        Some(dir) => {
+            let mut total = None;
+            let mut progress = None;
+            for set in &overrides.sets {
+                match set.split_once('=') {
+                    Some(("run.total_steps", v)) => {
+                        total = Some(v.trim().parse().map_err(|_| {
+                            wm_core::Error::config("run.total_steps", format!("`{v}` is not a number of steps"))
+                        })?)
+                    }
+                    Some(("run.progress", v)) => progress = Some(v.trim() == "true"),
+                    _ => {
+                        return Err(wm_core::Error::config(
+                            set.as_str(),
+                            "a resumed run keeps its config: only run.total_steps and run.progress can be changed",
+                        ));
+                    }
+                }
+            }
+            if overrides.env.is_some()
+                || overrides.policy.is_some()
+                || overrides.world_model.is_some()
+                || a.config.is_some()
+            {
+                return Err(wm_core::Error::config(
+                    "--resume",
+                    "a resumed run keeps its env, policy, world model and config file",
+                ));
+            }
+            wmrun::train::resume(registry, dir, total, progress)?
+        }
+        None => {
+            let config = RunConfig::load(a.config.as_deref(), &overrides)?;
+            wmrun::train::train(registry, config)?
+        }
+    };
     let ret = s
         .mean_return
         .map(|r| format!("{r:.3}"))
@@ -412,7 +454,7 @@ fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
         s.iterations, s.env_steps, s.episodes
     );
     println!(
-        "run directory: {} (config.toml, metrics.jsonl, curve.svg, checkpoints/)",
+        "run directory: {} (config.toml, metrics.jsonl, curve.svg, tensorboard/, checkpoints/)",
         s.dir.display()
     );
     Ok(ExitCode::SUCCESS)

@@ -14,8 +14,26 @@ pub fn builtin_plugins() -> Vec<&'static StaticPlugin> {
         wm_policy_random::PLUGINS,
         wm_linear_wm::PLUGINS,
         wm_vae_mdnrnn::PLUGINS,
+        wm_ppo::PLUGINS,
     ];
-    lists.into_iter().chain(python_plugins()).flatten().collect()
+    lists
+        .into_iter()
+        .chain(python_plugins())
+        .chain(zenoh_plugins())
+        .flatten()
+        .collect()
+}
+
+/// The `zenoh:` env family (simulators over zenoh), with the `zenoh` feature.
+#[cfg(feature = "zenoh")]
+fn zenoh_plugins() -> Option<&'static [StaticPlugin]> {
+    Some(wm_env_zenoh::PLUGINS)
+}
+
+/// Without the `zenoh` feature there is no `zenoh:` family.
+#[cfg(not(feature = "zenoh"))]
+fn zenoh_plugins() -> Option<&'static [StaticPlugin]> {
+    None
 }
 
 /// The `gym:` env family (gymnasium through embedded Python), with the `python` feature.
@@ -268,6 +286,12 @@ impl Registry {
                  feature, on by default). Rebuild with `cargo build --release --features python` (needs Python 3 \
                  and its libpython; see docs/GYM.md), or load the bridge as a plugin library: `cargo build \
                  --release -p wm-env-gym-cdylib`, then `--plugin target/release/libwm_env_gym_cdylib.so`."
+            )));
+        }
+        if cfg!(not(feature = "zenoh")) && kind == PluginKind::Env && name.starts_with("zenoh:") {
+            return Err(Error::other(format!(
+                "`{name}` is a simulator over zenoh, but this wmrun was built without the `zenoh` feature (on by \
+                 default): rebuild with `cargo build --release --features zenoh`"
             )));
         }
         let names: Vec<&str> = self

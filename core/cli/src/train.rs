@@ -1,18 +1,37 @@
-//! The generic training driver behind `wmrun train`: vector envs, an optional world model
-//! that turns observations into policy features, a policy that learns from each rollout,
-//! metrics, a learning curve and checkpoints in the run directory.
+//! The training driver behind `wmrun train`: the paper's loop for any env, world model and
+//! policy. Phases, each with a progress bar:
 //!
-//! One iteration:
-//! 1. collect `rollout_steps` steps from each of `num_envs` envs (`SAME_STEP` autoreset);
-//!    the policy sees the env observation, or with a world model `features(encode(obs), state)`,
-//!    the state carried through each episode by `predict` and reset at episode start;
-//! 2. `policy.learn(rollout)` (names in `wm_core::batch::rollout`; truncated episodes come
-//!    with the inputs of their final observation, for bootstrapping);
-//! 3. every `world_model_every` iterations, `world_model.train` on the rollout's transitions
-//!    (sequences of length 1: `obs[t]`, `action[t]`, the next observation; for a finished
-//!    episode the final observation, not the reset one);
-//! 4. a metrics line in `metrics.jsonl`, `curve.svg` redrawn, and every `checkpoint_every`
-//!    iterations (and at the end) checkpoints written atomically.
+//! 0. **Pretraining** (when `run.pretrain_episodes > 0`, a world model is configured and no
+//!    `run.world_model_checkpoint` is given): Brownian rollouts are recorded into
+//!    `<run>/pretrain/data`, and the world model is trained on them as `wmrun train-wm` does
+//!    (VAE, then LSTM; `run.pretrain_vae_epochs`, `run.pretrain_rnn_epochs`, paper: one each).
+//! 1. **Real rollouts**: `rollout_steps` steps from each of `num_envs` envs (`SAME_STEP`
+//!    autoreset, every episode seeded from the run seed). The policy sees the env observation,
+//!    or with a world model `features(encode(obs), state)`, the recurrent state carried
+//!    through each episode by `predict` and reset at episode start.
+//! 2. **PPO** (or whatever the policy does): `policy.learn(rollout)`; truncated episodes come
+//!    with the inputs of their final observation, for bootstrapping.
+//! 3. **Imagination** (`run.imagination`, needs a world model): `imagination_starts` rollouts
+//!    of `imagination_horizon` steps in the world model, started from real states of the last
+//!    rollout (its latents and recurrent states), rewards and dones predicted, the next
+//!    latent sampled from the mixture; every rollout is truncated at the horizon so the
+//!    critic's value is added there; a rollout that terminates restarts from another real
+//!    state. The policy learns from them with a second `learn` call (metrics `imagined/...`).
+//! 4. **World-model update** every `world_model_every` iterations (paper: 10) on the last
+//!    rollout's real data: windows of `world_model_seq_len` steps that never cross an
+//!    episode end, in batches of `world_model_batch`.
+//! 5. A metrics line in `metrics.jsonl`, the same scalars in TensorBoard event files
+//!    (`<run>/tensorboard`), `curve.svg` and `curve.png` redrawn, and every
+//!    `checkpoint_every` iterations (and at the end) a checkpoint written atomically.
+//!
+//! **Checkpoints and resume.** A checkpoint holds the policy, the world model and
+//! `trainer.json`: counters, the return window and curve, the trainer's generator, and for
+//! every env its episode index and the actions of its current episode, with the world
+//! model's recurrent state. Every episode is seeded (`VecEnv::with_episode_seeds`), so
+//! `wmrun train --resume runs/X` rebuilds each env mid-episode by replaying its actions and
+//! continues exactly: the same seed and thread count give the same curve as an
+//! uninterrupted run. A run killed at any moment loses at most the work since its last
+//! checkpoint; metrics lines written after that checkpoint are dropped on resume.
 
 use crate::config::RunConfig;
 use crate::curve;
@@ -20,12 +39,15 @@ use crate::registry::Registry;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use wm_core::batch::{rollout, sequences};
+use wm_core::batch::rollout;
+use wm_core::dataset::{Episode, sequence_batch};
 use wm_core::plugin::Json;
+use wm_core::vec_env::Replay;
 use wm_core::{
     ActMode, DType, EnvSpec, Error, Metrics, PluginKind, Policy, PolicyContext, Result, Space, Tensor, TensorDict,
     TensorView, VecEnv, WorldModel, WorldModelContext,
@@ -39,22 +61,20 @@ pub struct Agent {
     pub policy: Box<dyn Policy>,
 }
 
-/// Builds the envs, world model and policy of a config, resolving every plugin config.
-pub fn build(registry: &Registry, config: &mut RunConfig, num_envs: usize) -> Result<(VecEnv, Agent)> {
+/// Builds `num_envs` envs of a config (resolving its env config in place).
+pub fn make_envs(registry: &Registry, config: &mut RunConfig, num_envs: usize) -> Result<Vec<Box<dyn wm_core::Env>>> {
     let (env_entry, env_config) = registry
         .lookup(PluginKind::Env, &config.env.name, &config.env.config)
         .map_err(|e| e.in_section("env"))?;
     config.env.config = env_entry.resolve_config(&env_config).map_err(|e| e.in_section("env"))?;
-    let mut envs = Vec::with_capacity(num_envs);
-    for _ in 0..num_envs {
-        envs.push(
-            env_entry
-                .make_env(&config.env.config)
-                .map_err(|e| e.in_section("env"))?,
-        );
-    }
-    let venv = VecEnv::new(envs, config.run.env_threads)?;
-    let spec = venv.spec().clone();
+    (0..num_envs)
+        .map(|_| env_entry.make_env(&config.env.config).map_err(|e| e.in_section("env")))
+        .collect()
+}
+
+/// Builds the world model and policy of a config for an env of `spec`, resolving every
+/// plugin config.
+pub fn make_agent(registry: &Registry, config: &mut RunConfig, spec: &EnvSpec) -> Result<Agent> {
     let mut world_model = None;
     let mut input_space = spec.observation_space.clone();
     if let Some(w) = &mut config.world_model {
@@ -74,6 +94,24 @@ pub fn build(registry: &Registry, config: &mut RunConfig, num_envs: usize) -> Re
             .map_err(|e| e.in_section("world_model"))?;
         input_space = Space::uniform_box(&[wm.spec().feature_dim], DType::F32, f64::NEG_INFINITY, f64::INFINITY);
         world_model = Some(wm);
+    } else if config.policy.name == "ppo-latent"
+        && spec.observation_space.dtype() == DType::U8
+        && spec.observation_space.shape().len() == 3
+    {
+        return Err(Error::config(
+            "world_model",
+            format!(
+                "ppo-latent learns on a world model's features, and `{}` gives frames: add --world-model vae-mdnrnn \
+                 (or use ppo-pixels for the pixel baseline)",
+                spec.id
+            ),
+        ));
+    }
+    if config.run.imagination && world_model.is_none() {
+        return Err(Error::config(
+            "run.imagination",
+            "imagined rollouts need a world model: set [world_model] (or --world-model), or run.imagination = false",
+        ));
     }
     let (pentry, policy_config) = registry
         .lookup(PluginKind::Policy, &config.policy.name, &config.policy.config)
@@ -89,7 +127,16 @@ pub fn build(registry: &Registry, config: &mut RunConfig, num_envs: usize) -> Re
     let policy = pentry
         .make_policy(&config.policy.config, &pctx)
         .map_err(|e| e.in_section("policy"))?;
-    Ok((venv, Agent { world_model, policy }))
+    Ok(Agent { world_model, policy })
+}
+
+/// Builds the envs, world model and policy of a config, resolving every plugin config.
+pub fn build(registry: &Registry, config: &mut RunConfig, num_envs: usize) -> Result<(VecEnv, Agent)> {
+    let envs = make_envs(registry, config, num_envs)?;
+    let venv = VecEnv::with_episode_seeds(envs, config.run.env_threads)?;
+    let spec = venv.spec().clone();
+    let agent = make_agent(registry, config, &spec)?;
+    Ok((venv, agent))
 }
 
 impl Agent {
@@ -147,8 +194,15 @@ fn stack(items: &[Tensor]) -> Result<Tensor> {
     Tensor::stack(&v)
 }
 
+/// Rows `rows` of a `[B, ...]` tensor, stacked.
+fn gather(t: &Tensor, rows: &[usize]) -> Result<Tensor> {
+    let v = t.view();
+    let r: Vec<_> = rows.iter().map(|&i| v.row(i)).collect::<Result<_>>()?;
+    Tensor::stack(&r)
+}
+
 /// Statistics over the most recent finished episodes.
-#[derive(Default)]
+#[derive(Default, Clone, Serialize, Deserialize)]
 pub struct ReturnWindow {
     window: VecDeque<(f64, u64)>,
     cap: usize,
@@ -209,75 +263,684 @@ pub struct TrainSummary {
     pub episodes: u64,
 }
 
+/// A generator's exact position, for checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct RngState {
+    seed: Vec<u8>,
+    stream: u64,
+    /// The 128-bit word position, as a decimal string.
+    word_pos: String,
+}
+
+impl RngState {
+    fn of(r: &ChaCha8Rng) -> Self {
+        RngState {
+            seed: r.get_seed().to_vec(),
+            stream: r.get_stream(),
+            word_pos: r.get_word_pos().to_string(),
+        }
+    }
+
+    fn restore(&self) -> Result<ChaCha8Rng> {
+        let seed: [u8; 32] = self
+            .seed
+            .clone()
+            .try_into()
+            .map_err(|_| Error::Shape("trainer.json: generator seed must be 32 bytes".into()))?;
+        let pos: u128 = self
+            .word_pos
+            .parse()
+            .map_err(|_| Error::Shape("trainer.json: bad generator position".into()))?;
+        let mut r = ChaCha8Rng::from_seed(seed);
+        r.set_stream(self.stream);
+        r.set_word_pos(pos);
+        Ok(r)
+    }
+}
+
+/// One env's place at a checkpoint.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct EnvState {
+    episode: u64,
+    /// The current episode's actions, flattened (f32 or i64 by the action space).
+    actions_f32: Vec<f32>,
+    actions_i64: Vec<i64>,
+    steps: usize,
+}
+
+/// `checkpoints/trainer.json`: everything but the models.
+#[derive(Clone, Serialize, Deserialize)]
+struct TrainerState {
+    format: String,
+    iteration: u64,
+    env_steps: u64,
+    returns: ReturnWindow,
+    history: Vec<(u64, f64)>,
+    rng: RngState,
+    envs: Vec<EnvState>,
+    /// `[N, S]` world-model states, flattened (empty without a world model).
+    wm_state: Vec<f32>,
+    wall_time_s: f64,
+}
+
+const TRAINER_FORMAT: &str = "wmrun-trainer-v1";
+
+/// Tracks each env's current episode for checkpoints.
+struct EpisodeLog {
+    episode: Vec<u64>,
+    actions: Vec<Vec<Tensor>>,
+}
+
+impl EpisodeLog {
+    fn new(n: usize) -> Self {
+        EpisodeLog {
+            episode: vec![0; n],
+            actions: vec![Vec::new(); n],
+        }
+    }
+
+    fn record(&mut self, actions: &Tensor, dones: &[bool]) -> Result<()> {
+        for (i, &d) in dones.iter().enumerate() {
+            if d {
+                self.episode[i] += 1;
+                self.actions[i].clear();
+            } else {
+                self.actions[i].push(actions.view().row(i)?.to_tensor());
+            }
+        }
+        Ok(())
+    }
+
+    fn states(&self) -> Vec<EnvState> {
+        self.episode
+            .iter()
+            .zip(&self.actions)
+            .map(|(&episode, acts)| {
+                let mut s = EnvState {
+                    episode,
+                    actions_f32: vec![],
+                    actions_i64: vec![],
+                    steps: acts.len(),
+                };
+                for a in acts {
+                    match (a.as_f32(), a.as_i64()) {
+                        (Some(f), _) => s.actions_f32.extend_from_slice(f),
+                        (_, Some(i)) => s.actions_i64.extend_from_slice(i),
+                        _ => {}
+                    }
+                }
+                s
+            })
+            .collect()
+    }
+
+    fn from_states(states: &[EnvState], action_space: &Space) -> Result<(Self, Vec<Replay>)> {
+        let shape = action_space.shape();
+        let width = action_space.numel();
+        let mut log = EpisodeLog::new(states.len());
+        let mut replays = Vec::new();
+        for (i, s) in states.iter().enumerate() {
+            let mut acts = Vec::with_capacity(s.steps);
+            for k in 0..s.steps {
+                let a = match action_space.dtype() {
+                    DType::F32 => Tensor::from_f32(
+                        &shape,
+                        s.actions_f32.get(k * width..(k + 1) * width).ok_or_else(bad)?.to_vec(),
+                    ),
+                    DType::I64 => Tensor::from_i64(
+                        &shape,
+                        s.actions_i64.get(k * width..(k + 1) * width).ok_or_else(bad)?.to_vec(),
+                    ),
+                    DType::U8 => return Err(Error::Unsupported("resuming with u8 actions".into())),
+                }?;
+                acts.push(a);
+            }
+            log.episode[i] = s.episode;
+            log.actions[i] = acts.clone();
+            replays.push(Replay {
+                episode: s.episode,
+                actions: acts,
+            });
+        }
+        Ok((log, replays))
+    }
+}
+
+fn bad() -> Error {
+    Error::Shape("trainer.json: the recorded actions do not match the action space".into())
+}
+
+fn progress_bar(len: u64, progress: bool, template: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if !progress || std::env::var_os("CI").is_some() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(ProgressStyle::with_template(template).expect("valid template"));
+    bar
+}
+
+/// Phase 0: Brownian rollouts, then the world model trained on them; returns the checkpoint.
+fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> Result<PathBuf> {
+    let run = &config.run;
+    let wm = config.world_model.as_ref().expect("called with a world model");
+    let out = dir.join("pretrain");
+    let ckpt = out.join("world_model.ckpt");
+    if ckpt.exists() {
+        return Ok(ckpt);
+    }
+    let data = out.join("data");
+    if wm_core::dataset::chunk_paths(&data)
+        .map(|c| c.is_empty())
+        .unwrap_or(true)
+    {
+        eprintln!(
+            "pretraining: recording {} Brownian episodes into {}",
+            run.pretrain_episodes,
+            data.display()
+        );
+        crate::collect::collect(
+            registry,
+            &crate::collect::CollectOptions {
+                env: config.env.name.clone(),
+                env_config: config.env.config.clone(),
+                policy: "brownian".into(),
+                policy_config: Json::Null,
+                episodes: run.pretrain_episodes,
+                num_envs: run.num_envs.min(run.pretrain_episodes),
+                threads: run.env_threads,
+                seed: run.seed ^ 0x7072_6574,
+                chunk_episodes: 8,
+                out: data.clone(),
+                progress: run.progress,
+            },
+        )?;
+    }
+    eprintln!("pretraining: training `{}` on them into {}", wm.name, out.display());
+    crate::train_wm::train_wm(
+        registry,
+        &crate::train_wm::TrainWmOptions {
+            data,
+            world_model: wm.name.clone(),
+            config: wm.config.clone(),
+            out: out.clone(),
+            seed: run.seed,
+            seq_len: run.world_model_seq_len,
+            batch: run.world_model_batch,
+            vae_epochs: run.pretrain_vae_epochs,
+            rnn_epochs: run.pretrain_rnn_epochs,
+            patience: 3,
+            // A pretraining interrupted earlier continues where it stopped.
+            resume: out.join("train_wm_state.json").exists(),
+            progress: run.progress,
+        },
+    )?;
+    Ok(ckpt)
+}
+
+/// What one real rollout recorded besides the policy's batch, for imagination and the
+/// world-model update.
+struct RealData {
+    /// `[T][N, ...obs]` observations the actions were taken on.
+    obs: Vec<Tensor>,
+    /// `[T][N, ...obs]` observations after each action (the final one at an episode end).
+    next_obs: Vec<Tensor>,
+    actions: Vec<Tensor>,
+    rewards: Vec<f32>,
+    terminated: Vec<u8>,
+    dones: Vec<bool>,
+    /// `[T][N, L]` latents and `[T][N, S]` world-model states at each step.
+    latents: Vec<Tensor>,
+    states: Vec<Tensor>,
+}
+
+/// Episode segments of the last rollout, for `sequence_batch`: one per env and episode part.
+fn segments(d: &RealData, n: usize) -> Result<Vec<Episode>> {
+    let t_len = d.obs.len();
+    let mut out = Vec::new();
+    for i in 0..n {
+        let mut start = 0;
+        for t in 0..t_len {
+            if d.dones[t * n + i] || t + 1 == t_len {
+                let steps = start..=t;
+                let mut obs: Vec<TensorView<'_>> =
+                    steps.clone().map(|k| d.obs[k].view().row(i)).collect::<Result<_>>()?;
+                obs.push(d.next_obs[t].view().row(i)?);
+                let acts: Vec<TensorView<'_>> = steps
+                    .clone()
+                    .map(|k| d.actions[k].view().row(i))
+                    .collect::<Result<_>>()?;
+                out.push(Episode {
+                    obs: Tensor::stack(&obs)?,
+                    actions: Tensor::stack(&acts)?,
+                    rewards: steps.clone().map(|k| d.rewards[k * n + i]).collect(),
+                    terminated: steps.map(|k| d.terminated[k * n + i]).collect(),
+                });
+                start = t + 1;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Phase 4: the world model learns from the last rollout's windows.
+fn update_world_model(
+    wm: &mut dyn WorldModel,
+    d: &RealData,
+    n: usize,
+    run: &crate::config::RunSection,
+    rng: &mut ChaCha8Rng,
+) -> Result<Metrics> {
+    let eps = segments(d, n)?;
+    let l = run.world_model_seq_len;
+    let mut starts = Vec::new();
+    for (e, ep) in eps.iter().enumerate() {
+        if ep.len() >= l {
+            let offset = rng.random_range(0..=(ep.len() - l) % l);
+            starts.extend((offset..=ep.len() - l).step_by(l).map(|s| (e, s)));
+        }
+    }
+    for i in (1..starts.len()).rev() {
+        starts.swap(i, rng.random_range(0..=i));
+    }
+    let mut sum = Metrics::new();
+    let batches: Vec<&[(usize, usize)]> = starts.chunks(run.world_model_batch).collect();
+    for b in &batches {
+        let m = wm.train(&sequence_batch(&eps, l, b)?)?;
+        for (k, v) in m {
+            *sum.entry(k).or_insert(0.0) += v / batches.len() as f64;
+        }
+    }
+    sum.insert("sequences".into(), starts.len() as f64);
+    Ok(sum)
+}
+
+/// Phase 3: imagined rollouts from real states of the last rollout, as a rollout batch.
+fn imagine(
+    agent: &mut Agent,
+    d: &RealData,
+    n: usize,
+    run: &crate::config::RunSection,
+    rng: &mut ChaCha8Rng,
+) -> Result<TensorDict> {
+    let wm = agent.world_model.as_mut().expect("imagination needs a world model");
+    let (h, m) = (run.imagination_horizon, run.imagination_starts);
+    let t_len = d.latents.len();
+    let pick = |rng: &mut ChaCha8Rng| (rng.random_range(0..t_len), rng.random_range(0..n));
+    let starts: Vec<(usize, usize)> = (0..m).map(|_| pick(rng)).collect();
+    let row = |v: &[Tensor], (t, i): (usize, usize)| -> Result<Tensor> { v[t].view().row(i).map(|r| r.to_tensor()) };
+    let mut z = stack(&starts.iter().map(|&s| row(&d.latents, s)).collect::<Result<Vec<_>>>()?)?;
+    let mut s = stack(&starts.iter().map(|&s| row(&d.states, s)).collect::<Result<Vec<_>>>()?)?;
+    let (mut inputs, mut actions) = (Vec::with_capacity(h), Vec::with_capacity(h));
+    let (mut log_probs, mut values, mut rewards, mut terminated, mut truncated) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut trunc_index, mut trunc_inputs) = (Vec::new(), Vec::new());
+    for step in 0..h {
+        let f = wm.features(z.view(), s.view())?;
+        let out = agent.policy.act(f.view(), ActMode::Stochastic { seed: rng.random() })?;
+        let p = wm.predict(s.view(), z.view(), out.actions.view())?;
+        let next = wm.sample(&p, run.imagination_temperature as f32, rng.random())?;
+        let ended: Vec<bool> = p
+            .done
+            .iter()
+            .map(|&q| q as f64 > run.imagination_done_threshold)
+            .collect();
+        if let Some(i) = p.reward.iter().position(|r| !r.is_finite()) {
+            return Err(Error::InvalidValue(format!(
+                "the world model predicted a reward of {} in imagination (row {i})",
+                p.reward[i]
+            )));
+        }
+        let (mut z_next, mut s_next) = (next, p.state);
+        if step + 1 == h {
+            let f_end = wm.features(z_next.view(), s_next.view())?;
+            for (i, &e) in ended.iter().enumerate() {
+                if !e {
+                    trunc_index.push((step * m + i) as i64);
+                    trunc_inputs.push(f_end.view().row(i)?.to_tensor());
+                }
+            }
+        } else {
+            // A terminated imagined episode restarts from another real state (SAME_STEP).
+            let restart: Vec<usize> = (0..m).filter(|&i| ended[i]).collect();
+            if !restart.is_empty() {
+                let fresh: Vec<(usize, usize)> = restart.iter().map(|_| pick(rng)).collect();
+                let zs = stack(&fresh.iter().map(|&x| row(&d.latents, x)).collect::<Result<Vec<_>>>()?)?;
+                let ss = stack(&fresh.iter().map(|&x| row(&d.states, x)).collect::<Result<Vec<_>>>()?)?;
+                let idx: Vec<usize> = (0..restart.len()).collect();
+                for (k, &i) in restart.iter().enumerate() {
+                    copy_row(&mut z_next, i, &gather(&zs, &idx[k..=k])?)?;
+                    copy_row(&mut s_next, i, &gather(&ss, &idx[k..=k])?)?;
+                }
+            }
+        }
+        inputs.push(f);
+        actions.push(out.actions);
+        log_probs.extend(out.log_probs);
+        values.extend(out.values);
+        rewards.extend(p.reward.iter().copied());
+        terminated.extend(ended.iter().map(|&e| e as u8));
+        truncated.extend((0..m).map(|i| (step + 1 == h && !ended[i]) as u8));
+        z = z_next;
+        s = s_next;
+    }
+    let next_inputs = wm.features(z.view(), s.view())?;
+    let k = trunc_index.len();
+    let trunc = if k == 0 {
+        let mut shape = vec![0];
+        shape.extend_from_slice(&next_inputs.shape()[1..]);
+        Tensor::zeros(DType::F32, &shape)
+    } else {
+        stack(&trunc_inputs)?
+    };
+    Ok(TensorDict::new()
+        .with(rollout::INPUTS, stack(&inputs)?)
+        .with(rollout::ACTIONS, stack(&actions)?)
+        .with(rollout::LOG_PROBS, Tensor::from_f32(&[h, m], log_probs)?)
+        .with(rollout::VALUES, Tensor::from_f32(&[h, m], values)?)
+        .with(rollout::REWARDS, Tensor::from_f32(&[h, m], rewards)?)
+        .with(rollout::TERMINATED, Tensor::from_u8(&[h, m], terminated)?)
+        .with(rollout::TRUNCATED, Tensor::from_u8(&[h, m], truncated)?)
+        .with(rollout::NEXT_INPUTS, next_inputs)
+        .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[k], trunc_index)?)
+        .with(rollout::TRUNCATED_INPUTS, trunc))
+}
+
+/// Copies the single row of `src` (`[1, ...]`) into row `i` of `dst`.
+fn copy_row(dst: &mut Tensor, i: usize, src: &Tensor) -> Result<()> {
+    dst.view_mut().row_mut(i)?.copy_from(src.view().row(0)?)
+}
+
 /// Trains as `config` says, writing everything into the run directory.
-pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary> {
-    let num_envs = config.run.num_envs;
-    let (mut venv, mut agent) = build(registry, &mut config, num_envs)?;
+pub fn train(registry: &Registry, config: RunConfig) -> Result<TrainSummary> {
+    train_with(registry, config, None)
+}
+
+/// Continues the run in `dir` from its last checkpoint. `overrides` of `run.total_steps` or
+/// `run.progress` (e.g. to train longer) are applied to the run's saved config.
+pub fn resume(
+    registry: &Registry,
+    dir: &Path,
+    total_steps: Option<u64>,
+    progress: Option<bool>,
+) -> Result<TrainSummary> {
+    let cfg_path = dir.join("config.toml");
+    if !cfg_path.exists() {
+        return Err(Error::Io(format!(
+            "{} has no config.toml: is it a run directory made by `wmrun train`?",
+            dir.display()
+        )));
+    }
+    let mut config = RunConfig::load(Some(&cfg_path), &crate::config::Overrides::default())?;
+    if let Some(t) = total_steps {
+        config.run.total_steps = t;
+    }
+    if let Some(p) = progress {
+        config.run.progress = p;
+    }
+    // The run directory stays where it is, even if it was moved since.
+    config.run.out_dir = dir.parent().unwrap_or(Path::new(".")).display().to_string();
+    config.run.name = Some(dir.file_name().unwrap_or_default().to_string_lossy().into_owned());
+    let ckpt = latest_checkpoint(dir)?;
+    train_with(registry, config, Some(ckpt))
+}
+
+/// The directory of a run's latest complete checkpoint (`checkpoints/iter-N`, named by
+/// `checkpoints/latest`).
+pub fn latest_checkpoint(run_dir: &Path) -> Result<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    let latest = root.join("latest");
+    let name = std::fs::read_to_string(&latest).map_err(|e| {
+        Error::Io(format!(
+            "{} has no complete checkpoint ({}: {e}); was the run stopped before its first checkpoint?",
+            run_dir.display(),
+            latest.display()
+        ))
+    })?;
+    let p = root.join(name.trim());
+    if !p.is_dir() {
+        return Err(Error::Io(format!(
+            "{} names {}, which is missing",
+            latest.display(),
+            p.display()
+        )));
+    }
+    Ok(p)
+}
+
+/// Makes `ckpt` the latest checkpoint (an atomic rename of the `latest` pointer), then
+/// removes the older ones. Until the pointer moves, the previous checkpoint stays the
+/// latest, so a crash while writing never leaves a mix of two checkpoints.
+fn commit_checkpoint(run_dir: &Path, ckpt: &Path) -> Result<()> {
+    let root = run_dir.join("checkpoints");
+    let name = ckpt.file_name().unwrap_or_default().to_string_lossy().into_owned();
+    wm_core::write_atomic(&root.join("latest"), name.as_bytes())?;
+    if let Ok(entries) = std::fs::read_dir(&root) {
+        for e in entries.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if n.starts_with("iter-") && n != name {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    Ok(())
+}
+
+fn read_trainer_state(ckpt: &Path) -> Result<TrainerState> {
+    let p = ckpt.join("trainer.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| {
+        Error::Io(format!(
+            "cannot read {} ({e}): the run has no complete checkpoint to resume from",
+            p.display()
+        ))
+    })?;
+    let st: TrainerState =
+        serde_json::from_str(&text).map_err(|e| Error::Io(format!("{} is corrupt ({e})", p.display())))?;
+    if st.format != TRAINER_FORMAT {
+        return Err(Error::Io(format!(
+            "{} is `{}`, expected `{TRAINER_FORMAT}`",
+            p.display(),
+            st.format
+        )));
+    }
+    Ok(st)
+}
+
+/// Keeps the metrics lines of iterations up to `iteration` (work after the last checkpoint
+/// of a killed run is redone).
+fn truncate_metrics(path: &Path, iteration: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<Json>(l)
+                .ok()
+                .and_then(|j| j.get("iteration").and_then(|i| i.as_u64()))
+                .is_some_and(|i| i <= iteration)
+        })
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    wm_core::write_atomic(path, out.as_bytes())
+}
+
+fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<PathBuf>) -> Result<TrainSummary> {
+    let n = config.run.num_envs;
     let dir = Path::new(&config.run.out_dir).join(config.run_name());
     std::fs::create_dir_all(&dir)
         .map_err(|e| Error::Io(format!("cannot create run directory {}: {e}", dir.display())))?;
-    wm_core::write_atomic(&dir.join("config.toml"), config.to_toml()?.as_bytes())?;
+    let saved = match &resume_from {
+        Some(c) => Some(read_trainer_state(c)?),
+        None => None,
+    };
+    let envs = make_envs(registry, &mut config, n)?;
+    let mut venv = match &saved {
+        Some(st) => {
+            let space = envs[0].spec().action_space;
+            let (_, replays) = EpisodeLog::from_states(&st.envs, &space)?;
+            VecEnv::resume(envs, config.run.env_threads, config.run.seed, &replays)?
+        }
+        None => VecEnv::with_episode_seeds(envs, config.run.env_threads)?,
+    };
     let spec: EnvSpec = venv.spec().clone();
-    let run = &config.run;
-    let (t_len, n) = (run.rollout_steps, num_envs);
+    let mut agent = make_agent(registry, &mut config, &spec)?;
+    let setup_start = Instant::now();
+    if saved.is_none() {
+        if let Some(wm) = &mut agent.world_model {
+            let ckpt = match &config.run.world_model_checkpoint {
+                Some(p) => Some(PathBuf::from(p)),
+                None if config.run.pretrain_episodes > 0 => Some(pretrain(registry, &config, &dir)?),
+                None => None,
+            };
+            if let Some(p) = ckpt {
+                wm.load(&p).map_err(|e| e.in_section("run.world_model_checkpoint"))?;
+            }
+        }
+        let mut to_save = config.clone();
+        to_save.run.presets = false;
+        wm_core::write_atomic(&dir.join("config.toml"), to_save.to_toml()?.as_bytes())?;
+    }
+    let run = config.run.clone();
+    let t_len = run.rollout_steps;
     let steps_per_iter = (t_len * n) as u64;
     let iterations = run.total_steps.div_ceil(steps_per_iter);
 
-    let bar = ProgressBar::new(iterations * steps_per_iter);
-    if !run.progress || std::env::var_os("CI").is_some() {
-        bar.set_draw_target(ProgressDrawTarget::hidden());
-    }
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} train [{elapsed_precise}] {wide_bar} {human_pos}/{human_len} steps ({per_sec}, ETA {eta}) {msg}",
-        )
-        .expect("valid template"),
-    );
-
     let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x7261_6e64);
-    venv.reset(Some(run.seed))?;
+    let mut returns = ReturnWindow::new(run.return_window);
+    let mut history: Vec<(u64, f64)> = Vec::new();
+    let mut env_steps = 0u64;
+    let mut first_iteration = 1;
+    // A fresh run's wall-clock time includes pretraining, so comparisons with runs that have
+    // none (ppo-pixels) are fair.
+    let mut wall_before = setup_start.elapsed().as_secs_f64();
+    let mut log = EpisodeLog::new(n);
     let mut state = match &mut agent.world_model {
         Some(wm) => Some(wm.initial_state(n)?),
         None => None,
     };
-    let mut returns = ReturnWindow::new(run.return_window);
+    match (&saved, &resume_from) {
+        (Some(st), Some(ckpt)) => {
+            agent.load(ckpt)?;
+            if !venv.diverged().is_empty() {
+                eprintln!(
+                    "warning: envs {:?} did not replay to their checkpointed state (the env is not deterministic); \
+                     they continue from a fresh episode",
+                    venv.diverged()
+                );
+            }
+            rng = st.rng.restore()?;
+            returns = st.returns.clone();
+            history = st.history.clone();
+            env_steps = st.env_steps;
+            first_iteration = st.iteration + 1;
+            wall_before = st.wall_time_s;
+            log = EpisodeLog::from_states(&st.envs, &spec.action_space)?.0;
+            if let Some(s) = &mut state {
+                if s.numel() != st.wm_state.len() {
+                    return Err(Error::Shape(
+                        "trainer.json: the world-model state has the wrong size".into(),
+                    ));
+                }
+                *s = Tensor::from_f32(s.shape(), st.wm_state.clone())?;
+            }
+            truncate_metrics(&dir.join("metrics.jsonl"), st.iteration)?;
+            eprintln!(
+                "resuming {} at iteration {} ({} env steps)",
+                dir.display(),
+                st.iteration,
+                env_steps
+            );
+        }
+        _ => {
+            venv.reset(Some(run.seed))?;
+        }
+    }
     let mut metrics_file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(dir.join("metrics.jsonl"))
         .map_err(|e| Error::Io(format!("cannot open metrics file: {e}")))?;
-    let mut history: Vec<(u64, f64)> = Vec::new();
+    let mut tb = if run.tensorboard {
+        Some(
+            wm_tensorboard::EventWriter::create(&dir.join("tensorboard"))
+                .map_err(|e| Error::Io(format!("cannot write TensorBoard events in {}: {e}", dir.display())))?,
+        )
+    } else {
+        None
+    };
+    if let (Some(w), None) = (&mut tb, &saved) {
+        // The pretrained world model's pictures, when there are any.
+        let png = dir.join("pretrain").join("reconstructions.png");
+        if let Ok(bytes) = std::fs::read(&png)
+            && bytes.len() > 24
+            && bytes.starts_with(b"\x89PNG")
+        {
+            let be = |i: usize| u32::from_be_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
+            w.image_png("world_model/reconstructions", 0, &bytes, be(20), be(16), 3)
+                .map_err(|e| Error::Io(format!("cannot write TensorBoard events: {e}")))?;
+        }
+    }
+    let bar = progress_bar(
+        iterations * steps_per_iter,
+        run.progress,
+        "{spinner} train [{elapsed_precise}] {wide_bar} {human_pos}/{human_len} steps ({per_sec}, ETA {eta}) {msg}",
+    );
+    bar.set_position(env_steps.min(iterations * steps_per_iter));
     let start = Instant::now();
-    let mut env_steps = 0u64;
 
-    for iteration in 1..=iterations {
+    for iteration in first_iteration..=iterations {
         let iter_start = Instant::now();
+        let train_wm = agent.world_model.is_some()
+            && run.world_model_every > 0
+            && (iteration as usize).is_multiple_of(run.world_model_every);
+        let keep_real = train_wm || run.imagination;
+        let mut real = RealData {
+            obs: vec![],
+            next_obs: vec![],
+            actions: vec![],
+            rewards: vec![],
+            terminated: vec![],
+            dones: vec![],
+            latents: vec![],
+            states: vec![],
+        };
         let mut inputs = Vec::with_capacity(t_len);
         let mut actions = Vec::with_capacity(t_len);
         let (mut log_probs, mut values, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
         let (mut terminated, mut truncated) = (Vec::new(), Vec::new());
         let (mut trunc_index, mut trunc_inputs) = (Vec::new(), Vec::new());
-        let (mut wm_obs, mut wm_next, mut wm_act, mut wm_rew, mut wm_done) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let train_wm = agent.world_model.is_some()
-            && run.world_model_every > 0
-            && (iteration as usize).is_multiple_of(run.world_model_every);
 
+        // ---- 1. real rollout -------------------------------------------------------------
         for t in 0..t_len {
             let obs = venv.observations().clone();
             let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
             let out = agent.policy.act(x.view(), ActMode::Stochastic { seed: rng.random() })?;
             let step = venv.step(out.actions.view())?;
             env_steps += n as u64;
-            let done_rows: Vec<usize> = (0..n).filter(|&i| step.done(i)).collect();
+            let dones: Vec<bool> = (0..n).map(|i| step.done(i)).collect();
+            let done_rows: Vec<usize> = (0..n).filter(|&i| dones[i]).collect();
+            if keep_real {
+                let mut next = venv.observations().clone();
+                for &i in &done_rows {
+                    copy_row(&mut next, i, &gather(venv.final_observations(), &[i])?)?;
+                }
+                real.next_obs.push(next);
+                if let (Some(z), Some(s)) = (&z, &state) {
+                    real.latents.push(z.clone());
+                    real.states.push(s.clone());
+                }
+            }
             if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
                 let pred = wm.predict(s.view(), z.view(), out.actions.view())?;
                 *s = pred.state;
                 for (i, tr) in step.truncated.iter().enumerate() {
                     if *tr && !step.terminated[i] {
-                        let fin = Tensor::stack(&[venv.final_observations().view().row(i)?])?;
+                        let fin = gather(venv.final_observations(), &[i])?;
                         let zf = wm.encode(fin.view())?;
-                        let si = Tensor::stack(&[s.view().row(i)?])?;
+                        let si = gather(s, &[i])?;
                         let f = wm.features(zf.view(), si.view())?;
                         trunc_index.push((t * n + i) as i64);
                         trunc_inputs.push(f.view().row(0)?.to_tensor());
@@ -295,19 +958,13 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
                     }
                 }
             }
-            if train_wm {
-                for i in 0..n {
-                    wm_obs.push(obs.view().row(i)?.to_tensor());
-                    let next = if step.done(i) {
-                        venv.final_observations()
-                    } else {
-                        venv.observations()
-                    };
-                    wm_next.push(next.view().row(i)?.to_tensor());
-                    wm_act.push(out.actions.view().row(i)?.to_tensor());
-                    wm_rew.push(step.rewards[i] as f32);
-                    wm_done.push(step.terminated[i] as u8);
-                }
+            log.record(&out.actions, &dones)?;
+            if keep_real {
+                real.obs.push(obs);
+                real.actions.push(out.actions.clone());
+                real.rewards.extend(step.rewards.iter().map(|&r| r as f32));
+                real.terminated.extend(step.terminated.iter().map(|&d| d as u8));
+                real.dones.extend(&dones);
             }
             inputs.push(x);
             actions.push(out.actions);
@@ -325,16 +982,6 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
         let obs = venv.observations().clone();
         let (next_inputs, _) = agent.inputs(obs.view(), state.as_ref())?;
         let m = trunc_index.len();
-        let mut batch = TensorDict::new()
-            .with(rollout::INPUTS, stack(&inputs)?)
-            .with(rollout::ACTIONS, stack(&actions)?)
-            .with(rollout::LOG_PROBS, Tensor::from_f32(&[t_len, n], log_probs)?)
-            .with(rollout::VALUES, Tensor::from_f32(&[t_len, n], values)?)
-            .with(rollout::REWARDS, Tensor::from_f32(&[t_len, n], rewards)?)
-            .with(rollout::TERMINATED, Tensor::from_u8(&[t_len, n], terminated)?)
-            .with(rollout::TRUNCATED, Tensor::from_u8(&[t_len, n], truncated)?)
-            .with(rollout::NEXT_INPUTS, next_inputs.clone())
-            .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[m], trunc_index)?);
         let trunc_tensor = if m == 0 {
             let mut shape = vec![0];
             shape.extend_from_slice(&next_inputs.shape()[1..]);
@@ -342,70 +989,118 @@ pub fn train(registry: &Registry, mut config: RunConfig) -> Result<TrainSummary>
         } else {
             stack(&trunc_inputs)?
         };
-        batch.insert(rollout::TRUNCATED_INPUTS, trunc_tensor);
+        let batch = TensorDict::new()
+            .with(rollout::INPUTS, stack(&inputs)?)
+            .with(rollout::ACTIONS, stack(&actions)?)
+            .with(rollout::LOG_PROBS, Tensor::from_f32(&[t_len, n], log_probs)?)
+            .with(rollout::VALUES, Tensor::from_f32(&[t_len, n], values)?)
+            .with(rollout::REWARDS, Tensor::from_f32(&[t_len, n], rewards)?)
+            .with(rollout::TERMINATED, Tensor::from_u8(&[t_len, n], terminated)?)
+            .with(rollout::TRUNCATED, Tensor::from_u8(&[t_len, n], truncated)?)
+            .with(rollout::NEXT_INPUTS, next_inputs)
+            .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[m], trunc_index)?)
+            .with(rollout::TRUNCATED_INPUTS, trunc_tensor);
+        let rollout_s = iter_start.elapsed().as_secs_f64();
+
+        // ---- 2. learn from it ------------------------------------------------------------------
+        let learn_start = Instant::now();
         let policy_metrics = agent.policy.learn(&batch)?;
+        drop(batch);
 
-        let mut wm_metrics = Metrics::new();
-        if train_wm {
-            let b = wm_obs.len();
-            let pairs: Vec<Tensor> = wm_obs
-                .iter()
-                .zip(&wm_next)
-                .map(|(a, c)| Tensor::stack(&[a.view(), c.view()]))
-                .collect::<Result<_>>()?;
-            let acts: Vec<Tensor> = wm_act
-                .iter()
-                .map(|a| Tensor::stack(&[a.view()]))
-                .collect::<Result<_>>()?;
-            let seq = TensorDict::new()
-                .with(sequences::OBS, stack(&pairs)?)
-                .with(sequences::ACTIONS, stack(&acts)?)
-                .with(sequences::REWARDS, Tensor::from_f32(&[b, 1], wm_rew)?)
-                .with(sequences::DONES, Tensor::from_u8(&[b, 1], wm_done)?);
-            if let Some(wm) = &mut agent.world_model {
-                wm_metrics = wm.train(&seq)?;
-            }
+        // ---- 3. imagination -------------------------------------------------------------------
+        let mut imagined_metrics = Metrics::new();
+        if run.imagination && !real.latents.is_empty() {
+            let imagined = imagine(&mut agent, &real, n, &run, &mut rng)?;
+            let r = imagined.get(rollout::REWARDS)?.as_f32().unwrap_or(&[]);
+            let mean_r = r.iter().map(|&x| x as f64).sum::<f64>() / r.len().max(1) as f64;
+            imagined_metrics = agent.policy.learn(&imagined)?;
+            imagined_metrics.insert("reward_mean".into(), mean_r);
         }
+        let learn_s = learn_start.elapsed().as_secs_f64();
 
-        let wall = start.elapsed().as_secs_f64();
+        // ---- 4. world-model update ---------------------------------------------------------
+        let wm_start = Instant::now();
+        let mut wm_metrics = Metrics::new();
+        if train_wm && let Some(wm) = &mut agent.world_model {
+            wm_metrics = update_world_model(wm.as_mut(), &real, n, &run, &mut rng)?;
+        }
+        let wm_s = wm_start.elapsed().as_secs_f64();
+        drop(real);
+
+        // ---- 5. metrics, pictures, checkpoints -------------------------------------------------
+        let wall = wall_before + start.elapsed().as_secs_f64();
         let mut line = serde_json::Map::new();
+        let mut scalars: Vec<(String, f64)> = Vec::new();
         line.insert("iteration".into(), Json::from(iteration));
         line.insert("env_steps".into(), Json::from(env_steps));
-        line.insert("wall_time_s".into(), Json::from(wall));
-        line.insert(
-            "steps_per_sec".into(),
-            Json::from(steps_per_iter as f64 / iter_start.elapsed().as_secs_f64().max(1e-9)),
-        );
         line.insert("episodes".into(), Json::from(returns.total));
+        let mut put = |k: String, v: f64| {
+            line.insert(k.clone(), Json::from(v));
+            scalars.push((k, v));
+        };
+        put("wall_time_s".into(), wall);
+        put(
+            "steps_per_sec".into(),
+            steps_per_iter as f64 / iter_start.elapsed().as_secs_f64().max(1e-9),
+        );
+        put("time/rollout_s".into(), rollout_s);
+        put("time/learn_s".into(), learn_s);
+        put("time/world_model_s".into(), wm_s);
         if let Some((mean, median, len)) = returns.summary() {
-            line.insert("return_mean".into(), Json::from(mean));
-            line.insert("return_median".into(), Json::from(median));
-            line.insert("length_mean".into(), Json::from(len));
+            put("return_mean".into(), mean);
+            put("return_median".into(), median);
+            put("length_mean".into(), len);
             bar.set_message(format!("return {mean:.2}"));
         }
         for (k, v) in &policy_metrics {
-            line.insert(format!("policy/{k}"), Json::from(*v));
+            put(format!("policy/{k}"), *v);
+        }
+        for (k, v) in &imagined_metrics {
+            put(format!("imagined/{k}"), *v);
         }
         for (k, v) in &wm_metrics {
-            line.insert(format!("world_model/{k}"), Json::from(*v));
+            put(format!("world_model/{k}"), *v);
         }
+        // JSON has no NaN: such values are written as null.
         writeln!(metrics_file, "{}", Json::Object(line))
             .map_err(|e| Error::Io(format!("cannot write metrics: {e}")))?;
+        if let Some(w) = &mut tb {
+            let v: Vec<(&str, f64)> = scalars
+                .iter()
+                .filter(|(_, v)| v.is_finite())
+                .map(|(k, v)| (k.as_str(), *v))
+                .collect();
+            w.scalars(env_steps as i64, &v)
+                .and_then(|_| w.flush())
+                .map_err(|e| Error::Io(format!("cannot write TensorBoard events: {e}")))?;
+        }
         let title = format!("{} / {}: episode return", spec.id, config.policy.name);
         wm_core::write_atomic(
             &dir.join("curve.svg"),
-            curve::svg(&title, &history, config.run.return_window.min(20)).as_bytes(),
+            curve::svg(&title, &history, run.return_window.min(20)).as_bytes(),
         )?;
+        curve::raster(&history, run.return_window.min(20)).save_png(&dir.join("curve.png"))?;
         if (run.checkpoint_every > 0 && (iteration as usize).is_multiple_of(run.checkpoint_every))
             || iteration == iterations
         {
-            agent.save(&dir.join("checkpoints"))?;
-            let trainer =
-                serde_json::json!({"iteration": iteration, "env_steps": env_steps, "episodes": returns.total});
-            wm_core::write_atomic(
-                &dir.join("checkpoints").join("trainer.json"),
-                trainer.to_string().as_bytes(),
-            )?;
+            let ckpt = dir.join("checkpoints").join(format!("iter-{iteration:08}"));
+            agent.save(&ckpt)?;
+            let st = TrainerState {
+                format: TRAINER_FORMAT.into(),
+                iteration,
+                env_steps,
+                returns: returns.clone(),
+                history: history.clone(),
+                rng: RngState::of(&rng),
+                envs: log.states(),
+                wm_state: state
+                    .as_ref()
+                    .and_then(|s| s.as_f32().map(|v| v.to_vec()))
+                    .unwrap_or_default(),
+                wall_time_s: wall,
+            };
+            wm_core::write_atomic(&ckpt.join("trainer.json"), serde_json::to_string(&st)?.as_bytes())?;
+            commit_checkpoint(&dir, &ckpt)?;
         }
     }
     bar.finish_and_clear();

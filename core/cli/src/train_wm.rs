@@ -5,6 +5,8 @@
 //! model so far is checkpointed, and a phase stops early after `patience` epochs without
 //! improvement. Progress, metrics (`train_wm.jsonl`), pictures (`reconstructions.png`,
 //! `dream.gif`) and a resumable state (`train_wm_state.json`) go into the run directory.
+//! `--resume` continues from that state and the best checkpoint (weights and optimiser state);
+//! a finished run resumed with a larger `--rnn-epochs` trains the dynamics further.
 //!
 //! Held-out data: the last chunk when there are several, otherwise the last tenth of the
 //! episodes of the only chunk (at least one episode).
@@ -161,8 +163,24 @@ pub fn train_wm(registry: &Registry, opts: &TrainWmOptions) -> Result<TrainWmSum
             .map_err(|e| Error::Io(format!("cannot resume: {}: {e}", state_path.display())))?;
         state = serde_json::from_slice(&bytes)
             .map_err(|e| Error::Io(format!("{} is corrupt: {e}", state_path.display())))?;
-        if ckpt.exists() {
-            wm.load(&ckpt)?;
+        // The state is first saved after an epoch, and the first epoch of a run always saves the
+        // checkpoint: without it, the run would go on from a fresh model under the old state.
+        if !ckpt.exists() {
+            return Err(Error::Io(format!(
+                "cannot resume: {} is missing (the state in {} needs it)",
+                ckpt.display(),
+                state_path.display()
+            )));
+        }
+        wm.load(&ckpt)?;
+        // A finished run given more dynamics epochs than it ran trains the dynamics further
+        // (unless early stopping ended it); the representation phase, once done, stays done.
+        if state.finished
+            && state.phase == sequences::PHASE_DYNAMICS
+            && state.epoch < opts.rnn_epochs
+            && state.bad_epochs < opts.patience.max(1)
+        {
+            state.finished = false;
         }
     }
     let config_json = serde_json::json!({"world_model": opts.world_model, "config": cfg, "data": opts.data, "seq_len": opts.seq_len, "batch": opts.batch, "seed": opts.seed});

@@ -214,8 +214,22 @@ def make(env_id, kwargs, config, render):
                 f"({type(unwrapped).__name__}) has no configure() method; pass constructor "
                 f"arguments in `kwargs` instead"
             )
-        unwrapped.configure(config)
+        unwrapped.configure(_tuples(config))
     return env
+
+
+def _tuples(v):
+    """TOML has no tuples, and highway-env wants shapes and ranges as tuples (it writes
+    `(stack_size,) + observation_shape`): lists of numbers become tuples; other lists (of
+    names, of tables) stay lists."""
+    if isinstance(v, dict):
+        return {k: _tuples(x) for k, x in v.items()}
+    if isinstance(v, list):
+        items = [_tuples(x) for x in v]
+        if items and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in items):
+            return tuple(items)
+        return items
+    return v
 
 
 def _bound(v):

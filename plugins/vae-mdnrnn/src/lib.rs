@@ -31,7 +31,7 @@ pub mod model;
 pub mod params;
 
 use candle_core::{DType as CDType, Device, Tensor as CTensor};
-use model::{Lstm, MdnHead, Vae, mixture_nll};
+use model::{Backend, Lstm, MdnHead, Vae, mixture_nll};
 use params::{Adam, Params, ce, init_rng};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -66,6 +66,10 @@ pub struct Config {
     pub vae_batch: usize,
     /// Global gradient-norm clip of both optimisers. Default 1.0.
     pub grad_clip: f64,
+    /// Kernels for the convolutions, the LSTM and the optimisers: `"fast"` (`wm-nn`'s CPU
+    /// kernels) or `"candle"` (plain candle ops). Same parameters and checkpoints either way.
+    /// Default `"fast"`.
+    pub kernels: Backend,
 }
 
 impl Default for Config {
@@ -79,6 +83,7 @@ impl Default for Config {
             rnn_lr: 1e-3,
             vae_batch: 32,
             grad_clip: 1.0,
+            kernels: Backend::Fast,
         }
     }
 }
@@ -154,14 +159,18 @@ impl VaeMdnRnn {
                 return Err(Error::config(k, "must be at least 1"));
             }
         }
+        if cfg.kernels == Backend::Fast {
+            wm_nn::tune_allocator();
+        }
         let mut params = Params::default();
         let mut rng = init_rng(context.seed);
-        let vae = Vae::new(&mut params, &mut rng, channels, size, cfg.latent_dim)?;
-        let lstm = Lstm::new(&mut params, &mut rng, cfg.latent_dim + action_width, cfg.hidden)?;
+        let k = cfg.kernels;
+        let vae = Vae::new(&mut params, &mut rng, channels, size, cfg.latent_dim, k)?;
+        let lstm = Lstm::new(&mut params, &mut rng, cfg.latent_dim + action_width, cfg.hidden, k)?;
         let head = MdnHead::new(&mut params, &mut rng, cfg.hidden, cfg.mixtures, cfg.latent_dim)?;
         let clip = Some(cfg.grad_clip).filter(|c| *c > 0.0);
-        let vae_opt = Adam::new(params.with_prefix("vae."), cfg.vae_lr, 0.0, clip)?;
-        let rnn_opt = Adam::new(params.with_prefix("rnn."), cfg.rnn_lr, 0.0, clip)?;
+        let vae_opt = Adam::new(params.with_prefix("vae."), cfg.vae_lr, 0.0, clip, k)?;
+        let rnn_opt = Adam::new(params.with_prefix("rnn."), cfg.rnn_lr, 0.0, clip, k)?;
         Ok(VaeMdnRnn {
             cfg,
             obs_space: context.observation_space.clone(),
@@ -267,7 +276,7 @@ impl VaeMdnRnn {
     /// The VAE losses over `frames` (`[N, C, H, W]`): with `update`, one Adam step per
     /// `vae_batch` frames, in a shuffled order, covering every frame once; without, one pass
     /// over all of them. Returns the mean `(reconstruction, kl, grad norm)`.
-    fn vae_step(&mut self, frames: &CTensor, rng: &mut ChaCha8Rng, update: bool) -> Result<(f64, f64, f64)> {
+    pub fn vae_step(&mut self, frames: &CTensor, rng: &mut ChaCha8Rng, update: bool) -> Result<(f64, f64, f64)> {
         let n = frames.dim(0).map_err(ce)?;
         let mut order: Vec<u32> = (0..n as u32).collect();
         if update {
@@ -296,34 +305,26 @@ impl VaeMdnRnn {
         Ok((recon_sum / n, kl_sum / n, norm_sum / steps.max(1) as f64))
     }
 
-    /// One LSTM update on latent sequences `z [B, T+1, L]` with actions `[B, T, A]`.
-    fn rnn_step(&mut self, z: &CTensor, a: &CTensor, r: &CTensor, d: &CTensor, update: bool) -> Result<Metrics> {
-        let (b, t1, _) = z.dims3().map_err(ce)?;
+    /// The LSTM losses on latent sequences `z [B, T+1, L]` with actions `[B, T, A]`, rewards
+    /// and dones `[B, T]` (a done resets the state after its step), and with `update` one Adam
+    /// step. Returns the metrics `train` reports.
+    pub fn rnn_step(&mut self, z: &CTensor, a: &CTensor, r: &CTensor, d: &CTensor, update: bool) -> Result<Metrics> {
+        let (b, t1, l) = z.dims3().map_err(ce)?;
         let t = t1 - 1;
-        let mut h = CTensor::zeros((b, self.cfg.hidden), CDType::F32, &Device::Cpu).map_err(ce)?;
-        let mut c = h.clone();
-        let (mut nll, mut rmse, mut dbce) = (Vec::new(), Vec::new(), Vec::new());
-        for k in 0..t {
-            let zk = z.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
-            let ak = a.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
-            let x = CTensor::cat(&[&zk, &ak], 1).map_err(ce)?;
-            (h, c) = self.lstm.step(&x, &h, &c)?;
-            let out = self.head.forward(&h)?;
-            let target = z.narrow(1, k + 1, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
-            nll.push(mixture_nll(&out, &target)?);
-            let rk = r.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
-            rmse.push((out.reward - &rk).map_err(ce)?.sqr().map_err(ce)?);
-            let dk = d.narrow(1, k, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
-            dbce.push(bce_with_logits(&out.done_logit, &dk)?);
-            // A finished episode does not leak its memory into the next one.
-            let keep = (1.0 - &dk).map_err(ce)?.unsqueeze(1).map_err(ce)?;
-            h = h.broadcast_mul(&keep).map_err(ce)?;
-            c = c.broadcast_mul(&keep).map_err(ce)?;
-        }
-        let mean = |v: Vec<CTensor>| -> Result<CTensor> { CTensor::stack(&v, 0).map_err(ce)?.mean_all().map_err(ce) };
-        let nll = (mean(nll)? / self.cfg.latent_dim as f64).map_err(ce)?;
-        let rmse = mean(rmse)?;
-        let dbce = mean(dbce)?;
+        let x = CTensor::cat(&[&z.narrow(1, 0, t).map_err(ce)?, a], 2).map_err(ce)?;
+        // A finished episode does not leak its memory into the next one.
+        let keep = (1.0 - d).map_err(ce)?;
+        let h = self.lstm.sequence(&x, &keep)?;
+        let out = self.head.forward(&h.reshape((b * t, self.cfg.hidden)).map_err(ce)?)?;
+        let target = z.narrow(1, 1, t).map_err(ce)?.reshape((b * t, l)).map_err(ce)?;
+        let nll = mixture_nll(&out, &target)?;
+        let r = r.reshape(b * t).map_err(ce)?;
+        let d = d.reshape(b * t).map_err(ce)?;
+        let rmse = (out.reward - &r).map_err(ce)?.sqr().map_err(ce)?;
+        let dbce = bce_with_logits(&out.done_logit, &d)?;
+        let nll = (nll.mean_all().map_err(ce)? / self.cfg.latent_dim as f64).map_err(ce)?;
+        let rmse = rmse.mean_all().map_err(ce)?;
+        let dbce = dbce.mean_all().map_err(ce)?;
         let loss = ((&nll + &rmse).map_err(ce)? + &dbce).map_err(ce)?;
         let s = |t: &CTensor| t.to_scalar::<f32>().map(|v| v as f64).map_err(ce);
         let mut m = Metrics::from([

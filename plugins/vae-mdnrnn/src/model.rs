@@ -1,11 +1,13 @@
 //! The networks: a convolutional VAE (World Models' encoder, a mirrored decoder) and an
-//! LSTM with a Gaussian-mixture head, written with candle tensor ops so the fast kernels of
-//! a later crate can replace any layer without changing the model.
+//! LSTM with a Gaussian-mixture head, written with candle tensor ops; the convolutions, the
+//! LSTM and the optimiser run on `wm-nn`'s kernels or on plain candle ops, as the
+//! [`Backend`] given at construction says (the same parameters and checkpoints either way).
 
 use crate::params::{Params, ce};
 use candle_core::{D, Tensor};
 use rand_chacha::ChaCha8Rng;
 use wm_core::{Error, Result};
+pub use wm_nn::Backend;
 
 /// A 2-D convolution (or transposed convolution) with bias.
 pub struct Conv {
@@ -14,10 +16,12 @@ pub struct Conv {
     stride: usize,
     output_padding: usize,
     transposed: bool,
+    backend: Backend,
 }
 
 impl Conv {
     /// `Conv2d(c_in, c_out, k, stride)`, PyTorch's default initialisation.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         p: &mut Params,
         rng: &mut ChaCha8Rng,
@@ -26,6 +30,7 @@ impl Conv {
         c_out: usize,
         k: usize,
         stride: usize,
+        backend: Backend,
     ) -> Result<Self> {
         let bound = 1.0 / ((c_in * k * k) as f64).sqrt();
         let w = p.uniform(rng, &format!("{name}.weight"), &[c_out, c_in, k, k], bound)?;
@@ -36,10 +41,12 @@ impl Conv {
             stride,
             output_padding: 0,
             transposed: false,
+            backend,
         })
     }
 
     /// `ConvTranspose2d(c_in, c_out, k, stride, output_padding)`, channels given as `(c_in, c_out)`.
+    #[allow(clippy::too_many_arguments)]
     pub fn transposed(
         p: &mut Params,
         rng: &mut ChaCha8Rng,
@@ -48,6 +55,7 @@ impl Conv {
         k: usize,
         stride: usize,
         output_padding: usize,
+        backend: Backend,
     ) -> Result<Self> {
         let bound = 1.0 / ((c_out * k * k) as f64).sqrt();
         let w = p.uniform(rng, &format!("{name}.weight"), &[c_in, c_out, k, k], bound)?;
@@ -58,18 +66,19 @@ impl Conv {
             stride,
             output_padding,
             transposed: true,
+            backend,
         })
     }
 
     /// Applies the layer to `[B, C, H, W]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = if self.transposed {
-            x.conv_transpose2d(&self.w, 0, self.output_padding, self.stride, 1)
+        let (w, b) = (&self.w, Some(&self.b));
+        if self.transposed {
+            wm_nn::conv_transpose2d(x, w, b, self.stride, 0, self.output_padding, self.backend)
         } else {
-            x.conv2d(&self.w, 0, self.stride, 1, 1)
+            wm_nn::conv2d(x, w, b, self.stride, 0, self.backend)
         }
-        .map_err(ce)?;
-        y.broadcast_add(&self.b.reshape((1, (), 1, 1)).map_err(ce)?).map_err(ce)
+        .map_err(ce)
     }
 }
 
@@ -133,12 +142,19 @@ const WIDTHS: [usize; 4] = [32, 64, 128, 256];
 
 impl Vae {
     /// A VAE for `channels x size x size` frames with `latent` dimensions.
-    pub fn new(p: &mut Params, rng: &mut ChaCha8Rng, channels: usize, size: usize, latent: usize) -> Result<Self> {
+    pub fn new(
+        p: &mut Params,
+        rng: &mut ChaCha8Rng,
+        channels: usize,
+        size: usize,
+        latent: usize,
+        backend: Backend,
+    ) -> Result<Self> {
         let sizes = encoder_sizes(size)?;
         let mut enc = Vec::new();
         let mut c = channels;
         for (i, &w) in WIDTHS.iter().enumerate() {
-            enc.push(Conv::new(p, rng, &format!("vae.enc{i}"), c, w, 4, 2)?);
+            enc.push(Conv::new(p, rng, &format!("vae.enc{i}"), c, w, 4, 2, backend)?);
             c = w;
         }
         let last = sizes[4];
@@ -165,6 +181,7 @@ impl Vae {
                 4,
                 2,
                 op,
+                backend,
             )?);
             c_in = c_out;
         }
@@ -250,31 +267,40 @@ pub struct Lstm {
     b: Tensor,
     /// Hidden size.
     pub hidden: usize,
+    backend: Backend,
 }
 
 impl Lstm {
     /// `LSTM(n_in, hidden)` with PyTorch's initialisation (one summed bias).
-    pub fn new(p: &mut Params, rng: &mut ChaCha8Rng, n_in: usize, hidden: usize) -> Result<Self> {
+    pub fn new(p: &mut Params, rng: &mut ChaCha8Rng, n_in: usize, hidden: usize, backend: Backend) -> Result<Self> {
         let bound = 1.0 / (hidden as f64).sqrt();
         let w_ih = p.uniform(rng, "rnn.lstm.w_ih", &[4 * hidden, n_in], bound)?;
         let w_hh = p.uniform(rng, "rnn.lstm.w_hh", &[4 * hidden, hidden], bound)?;
         let b = p.uniform(rng, "rnn.lstm.bias", &[4 * hidden], bound)?;
-        Ok(Lstm { w_ih, w_hh, b, hidden })
+        Ok(Lstm {
+            w_ih,
+            w_hh,
+            b,
+            hidden,
+            backend,
+        })
     }
 
     /// One step: `x [B, n_in]`, `(h, c) [B, H]` to the next `(h, c)`.
     pub fn step(&self, x: &Tensor, h: &Tensor, c: &Tensor) -> Result<(Tensor, Tensor)> {
-        let gates = (x.matmul(&self.w_ih.t().map_err(ce)?).map_err(ce)?
-            + h.matmul(&self.w_hh.t().map_err(ce)?).map_err(ce)?)
-        .map_err(ce)?
-        .broadcast_add(&self.b)
-        .map_err(ce)?;
-        let g = gates.chunk(4, 1).map_err(ce)?;
-        let sig = |t: &Tensor| candle_nn::ops::sigmoid(t).map_err(ce);
-        let (i, f, gg, o) = (sig(&g[0])?, sig(&g[1])?, g[2].tanh().map_err(ce)?, sig(&g[3])?);
-        let c2 = ((f * c).map_err(ce)? + (i * gg).map_err(ce)?).map_err(ce)?;
-        let h2 = (o * c2.tanh().map_err(ce)?).map_err(ce)?;
-        Ok((h2, c2))
+        let x = x.unsqueeze(1).map_err(ce)?;
+        let out = wm_nn::lstm(&x, &self.w_ih, &self.w_hh, &self.b, h, c, None, self.backend).map_err(ce)?;
+        Ok((out.h.squeeze(1).map_err(ce)?, out.c.squeeze(1).map_err(ce)?))
+    }
+
+    /// A whole sequence from a zero state: `x [B, T, n_in]` to the hidden states `[B, T, H]`
+    /// after every step, where after step `t` the state carried on is multiplied by
+    /// `keep [B, T]` (0 at the end of an episode resets it).
+    pub fn sequence(&self, x: &Tensor, keep: &Tensor) -> Result<Tensor> {
+        let b = x.dim(0).map_err(ce)?;
+        let z = Tensor::zeros((b, self.hidden), candle_core::DType::F32, x.device()).map_err(ce)?;
+        let out = wm_nn::lstm(x, &self.w_ih, &self.w_hh, &self.b, &z, &z, Some(keep), self.backend).map_err(ce)?;
+        Ok(out.h)
     }
 }
 

@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use wm_core::{Error, Result};
+use wm_nn::{AdamWConfig, Backend};
 
 /// Converts a candle error into a wmrun error.
 pub fn ce(e: candle_core::Error) -> Error {
@@ -81,11 +82,19 @@ pub struct Adam {
     eps: f64,
     weight_decay: f64,
     clip: Option<f64>,
+    backend: Backend,
 }
 
 impl Adam {
-    /// An optimiser over `vars`.
-    pub fn new(vars: Vec<(String, Var)>, lr: f64, weight_decay: f64, clip: Option<f64>) -> Result<Self> {
+    /// An optimiser over `vars`, updating them with `backend`'s kernels (fast: in place, one
+    /// pass; candle: tensor ops).
+    pub fn new(
+        vars: Vec<(String, Var)>,
+        lr: f64,
+        weight_decay: f64,
+        clip: Option<f64>,
+        backend: Backend,
+    ) -> Result<Self> {
         let zeros = |v: &Var| Tensor::zeros(v.shape(), DType::F32, &Device::Cpu).map_err(ce);
         let m = vars.iter().map(|(_, v)| zeros(v)).collect::<Result<_>>()?;
         let v2 = vars.iter().map(|(_, v)| zeros(v)).collect::<Result<_>>()?;
@@ -100,28 +109,15 @@ impl Adam {
             eps: 1e-8,
             weight_decay,
             clip,
+            backend,
         })
     }
 
     /// One update from `grads`; returns the global gradient norm before clipping.
     pub fn step(&mut self, grads: &GradStore) -> Result<f64> {
-        let mut sq = 0.0f64;
-        let mut gs = Vec::with_capacity(self.vars.len());
-        for (_, var) in &self.vars {
-            let g = match grads.get(var.as_tensor()) {
-                Some(g) => g.clone(),
-                None => var.zeros_like().map_err(ce)?,
-            };
-            sq += g
-                .sqr()
-                .map_err(ce)?
-                .sum_all()
-                .map_err(ce)?
-                .to_scalar::<f32>()
-                .map_err(ce)? as f64;
-            gs.push(g);
-        }
-        let norm = sq.sqrt();
+        let params: Vec<&Tensor> = self.vars.iter().map(|(_, v)| v.as_tensor()).collect();
+        let gs: Vec<Option<&Tensor>> = params.iter().map(|p| grads.get(p)).collect();
+        let norm = wm_nn::grad_norm(&gs, self.backend).map_err(ce)?;
         if !norm.is_finite() {
             return Err(Error::InvalidValue(format!(
                 "gradient norm is {norm}; the update was skipped"
@@ -132,25 +128,24 @@ impl Adam {
             _ => 1.0,
         };
         self.step += 1;
-        let t = self.step as i32;
-        let (bc1, bc2) = (1.0 - self.beta1.powi(t), 1.0 - self.beta2.powi(t));
-        for (i, (_, var)) in self.vars.iter().enumerate() {
-            let g = (&gs[i] * scale).map_err(ce)?;
-            let m = ((&self.m[i] * self.beta1).map_err(ce)? + (&g * (1.0 - self.beta1)).map_err(ce)?).map_err(ce)?;
-            let v = ((&self.v[i] * self.beta2).map_err(ce)?
-                + (g.sqr().map_err(ce)? * (1.0 - self.beta2)).map_err(ce)?)
-            .map_err(ce)?;
-            let mhat = (&m / bc1).map_err(ce)?;
-            let denom = ((&v / bc2).map_err(ce)?.sqrt().map_err(ce)? + self.eps).map_err(ce)?;
-            let mut update = (mhat / denom).map_err(ce)?;
-            if self.weight_decay > 0.0 {
-                update = (update + (var.as_tensor() * self.weight_decay).map_err(ce)?).map_err(ce)?;
-            }
-            let next = (var.as_tensor() - (update * self.lr).map_err(ce)?).map_err(ce)?;
-            var.set(&next).map_err(ce)?;
-            self.m[i] = m;
-            self.v[i] = v;
-        }
+        let cfg = AdamWConfig {
+            lr: self.lr,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            eps: self.eps,
+            weight_decay: self.weight_decay,
+        };
+        wm_nn::adamw_update(
+            &params,
+            &gs,
+            &mut self.m,
+            &mut self.v,
+            self.step,
+            scale,
+            &cfg,
+            self.backend,
+        )
+        .map_err(ce)?;
         Ok(norm)
     }
 

@@ -254,3 +254,116 @@ fn evaluate_changes_nothing_and_phases_pick_the_part() {
         "the representation phase leaves the LSTM alone"
     );
 }
+
+fn sequence_batch(done_at_1: bool) -> TensorDict {
+    TensorDict::new()
+        .with(
+            sequences::OBS,
+            Tensor::from_u8(&[2, 4, 64, 64, 3], disc_frames(8, 0)).unwrap(),
+        )
+        .with(
+            sequences::ACTIONS,
+            Tensor::from_i64(&[2, 3], vec![0, 2, 1, 1, 0, 2]).unwrap(),
+        )
+        .with(
+            sequences::REWARDS,
+            Tensor::from_f32(&[2, 3], vec![0.1, 0.2, -0.3, 0.0, 0.5, 1.0]).unwrap(),
+        )
+        .with(
+            sequences::DONES,
+            Tensor::from_u8(&[2, 3], vec![0, u8::from(done_at_1), 0, 0, 0, 1]).unwrap(),
+        )
+}
+
+fn close_tensors(a: &Tensor, b: &Tensor, tol: f32) {
+    let (a, b) = (a.as_f32().unwrap(), b.as_f32().unwrap());
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+    for (x, y) in a.iter().zip(b) {
+        assert!((x - y).abs() <= tol * scale, "{x} vs {y} (scale {scale})");
+    }
+}
+
+#[test]
+fn fast_and_candle_kernels_train_alike() {
+    let c = ctx(Space::discrete(3));
+    let with = |kernels| Config { kernels, ..small() };
+    let mut fast = VaeMdnRnn::new(with(Backend::Fast), &c).unwrap();
+    let mut reference = VaeMdnRnn::new(with(Backend::Candle), &c).unwrap();
+    let obs = Tensor::from_u8(&[3, 64, 64, 3], disc_frames(3, 9)).unwrap();
+    close_tensors(
+        &fast.encode(obs.view()).unwrap(),
+        &reference.encode(obs.view()).unwrap(),
+        1e-5,
+    );
+    for step in 0..4 {
+        let batch = sequence_batch(step % 2 == 0);
+        let (mf, mr) = (fast.train(&batch).unwrap(), reference.train(&batch).unwrap());
+        assert_eq!(mf.keys().collect::<Vec<_>>(), mr.keys().collect::<Vec<_>>());
+        for (k, v) in &mf {
+            let want = mr[k];
+            assert!(
+                (v - want).abs() <= 1e-3 * want.abs().max(1.0),
+                "step {step} {k}: {v} vs {want}"
+            );
+        }
+    }
+    close_tensors(
+        &fast.encode(obs.view()).unwrap(),
+        &reference.encode(obs.view()).unwrap(),
+        1e-3,
+    );
+    let z = fast.encode(obs.view()).unwrap();
+    let (sf, sr) = (fast.initial_state(3).unwrap(), reference.initial_state(3).unwrap());
+    let a = Tensor::from_i64(&[3], vec![0, 1, 2]).unwrap();
+    let (pf, pr) = (
+        fast.predict(sf.view(), z.view(), a.view()).unwrap(),
+        reference.predict(sr.view(), z.view(), a.view()).unwrap(),
+    );
+    close_tensors(&pf.mixture.means, &pr.mixture.means, 1e-3);
+    close_tensors(&pf.state, &pr.state, 1e-3);
+}
+
+#[test]
+fn checkpoints_load_across_kernels() {
+    let c = ctx(Space::discrete(3));
+    let mut fast = VaeMdnRnn::new(small(), &c).unwrap();
+    fast.train(&sequence_batch(true)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("wm.safetensors");
+    fast.save(&path).unwrap();
+    let mut reference = VaeMdnRnn::new(
+        Config {
+            kernels: Backend::Candle,
+            ..small()
+        },
+        &c,
+    )
+    .unwrap();
+    reference.load(&path).unwrap();
+    let obs = Tensor::from_u8(&[2, 64, 64, 3], disc_frames(2, 4)).unwrap();
+    close_tensors(
+        &reference.encode(obs.view()).unwrap(),
+        &fast.encode(obs.view()).unwrap(),
+        1e-5,
+    );
+    // And back: the candle model's checkpoint loads into a fast one, bit for bit.
+    reference.save(&path).unwrap();
+    let mut again = VaeMdnRnn::new(small(), &c).unwrap();
+    again.load(&path).unwrap();
+    assert!(
+        again
+            .encode(obs.view())
+            .unwrap()
+            .bitwise_eq(&fast.encode(obs.view()).unwrap())
+    );
+}
+
+#[test]
+fn kernels_is_a_config_key() {
+    let cfg: Config = serde_json::from_value(serde_json::json!({"kernels": "candle"})).unwrap();
+    assert_eq!(cfg.kernels, Backend::Candle);
+    assert_eq!(Config::default().kernels, Backend::Fast);
+    let e = serde_json::from_value::<Config>(serde_json::json!({"kernels": "gpu"})).unwrap_err();
+    assert!(e.to_string().contains("unknown variant"), "{e}");
+}

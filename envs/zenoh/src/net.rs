@@ -1,0 +1,558 @@
+//! Zenoh sessions, key expressions, simulator discovery, and the agent side of a request.
+//!
+//! Key expressions (all under [`NAMESPACE`]):
+//!
+//! | key | what |
+//! | --- | --- |
+//! | `wmrun/<sim>/alive` | liveliness token of a running simulator |
+//! | `wmrun/<sim>/{spec,open,reset,step,render,close}` | the simulator's queryable, one request kind per key |
+//! | `wmrun/<sim>/agent/<id>` | liveliness token of the agent driving `<sim>` (16 hex digits) |
+//! | `wmrun/<sim>/stream/obs`, `wmrun/<sim>/stream/action` | streaming mode topics |
+//!
+//! Without a zenoh config file, sessions are peers on loopback with multicast and gossip
+//! scouting off: simulators listen on `tcp/127.0.0.1:<port>` ([`DEFAULT_ENDPOINT`]) and agents
+//! connect to every simulator endpoint they are given (and reconnect by themselves when a
+//! simulator comes back).
+
+use crate::protocol::{Body, DecodeError, Kind, Limits, Message, Reason, Rejections, decode, encode};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+use wm_core::{Error, Result};
+use zenoh::Wait;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::query::{ConsolidationMode, QueryTarget};
+
+/// The first chunk of every key expression.
+pub const NAMESPACE: &str = "wmrun";
+/// Where a simulator listens, and an agent connects, by default.
+pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// `wmrun/<sim>/<op>`.
+pub fn key(sim: &str, op: &str) -> String {
+    format!("{NAMESPACE}/{sim}/{op}")
+}
+
+/// The liveliness key of a simulator.
+pub fn alive_key(sim: &str) -> String {
+    key(sim, "alive")
+}
+
+/// The liveliness key of agent `agent` driving `sim`.
+pub fn agent_key(sim: &str, agent: u64) -> String {
+    format!("{NAMESPACE}/{sim}/agent/{agent:016x}")
+}
+
+/// The agent id in an agent liveliness key, if it is one.
+pub fn agent_of_key(key: &str) -> Option<u64> {
+    let hex = key.rsplit('/').next()?;
+    (hex.len() == 16).then(|| u64::from_str_radix(hex, 16).ok()).flatten()
+}
+
+/// The topic a streaming simulator publishes observations on.
+pub fn stream_obs_key(sim: &str) -> String {
+    key(sim, "stream/obs")
+}
+
+/// The topic a streaming simulator takes actions from.
+pub fn stream_action_key(sim: &str) -> String {
+    key(sim, "stream/action")
+}
+
+const FORBIDDEN: &[char] = &['/', '*', '$', '?', '#', '@'];
+
+/// Checks a simulator name: one key-expression chunk, no wildcards, no spaces.
+pub fn check_sim_name(name: &str) -> Result<()> {
+    if name.is_empty() {
+        return Err(Error::config("id", "the simulator name is empty"));
+    }
+    if let Some(c) = name.chars().find(|c| FORBIDDEN.contains(c) || c.is_whitespace()) {
+        return Err(Error::config(
+            "id",
+            format!(
+                "simulator name `{name}` contains {c:?}; names are one zenoh key chunk without / * $ ? # @ or spaces"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// True when `target` is a pattern (it has a `*`) rather than one simulator's name.
+pub fn is_pattern(target: &str) -> bool {
+    target.contains('*')
+}
+
+/// The key-expression chunk of a name or pattern: `*` stays `*`, `car-*` becomes `car-$*`.
+pub fn pattern_chunk(pattern: &str) -> Result<String> {
+    check_sim_name(&pattern.replace('*', "x"))?;
+    if pattern.contains("**") {
+        return Err(Error::config("id", format!("pattern `{pattern}`: use a single `*`")));
+    }
+    if pattern == "*" {
+        return Ok("*".into());
+    }
+    Ok(pattern.replace('*', "$*"))
+}
+
+/// True when simulator `name` matches `pattern` (`*` matches any run of characters).
+pub fn matches(pattern: &str, name: &str) -> bool {
+    let parts: Vec<&str> = pattern.split('*').collect();
+    if parts.len() == 1 {
+        return pattern == name;
+    }
+    let (first, last) = (parts[0], parts[parts.len() - 1]);
+    if !name.starts_with(first) || name.len() < first.len() + last.len() || !name.ends_with(last) {
+        return false;
+    }
+    let mut rest = &name[first.len()..name.len() - last.len()];
+    for p in &parts[1..parts.len() - 1] {
+        match rest.find(p) {
+            Some(i) => rest = &rest[i + p.len()..],
+            None => return false,
+        }
+    }
+    true
+}
+
+/// How to reach the zenoh network.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct NetConfig {
+    /// A zenoh config file (JSON5): endpoints, routers, TLS, access control. Without it the
+    /// loopback defaults of the module docs apply.
+    pub zenoh_config: Option<PathBuf>,
+    /// Endpoints to listen on; `None`: none (agents) or the file's.
+    pub listen: Option<Vec<String>>,
+    /// Endpoints to connect to; `None`: the file's, or nothing.
+    pub connect: Option<Vec<String>>,
+}
+
+impl NetConfig {
+    /// The zenoh config: the file (if any), else the loopback defaults, then the explicit
+    /// `listen` and `connect` endpoints on top.
+    pub fn to_zenoh(&self) -> Result<zenoh::Config> {
+        let set = |c: &mut zenoh::Config, k: &str, v: &str| {
+            c.insert_json5(k, v)
+                .map_err(|e| Error::config("zenoh_config", format!("cannot set {k} = {v}: {e}")))
+        };
+        let mut c = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| {
+                Error::config(
+                    "zenoh_config",
+                    format!("cannot load zenoh config {}: {e}", path.display()),
+                )
+            })?,
+            None => {
+                let mut c = zenoh::Config::default();
+                set(&mut c, "mode", "\"peer\"")?;
+                set(&mut c, "scouting/multicast/enabled", "false")?;
+                set(&mut c, "scouting/gossip/enabled", "false")?;
+                set(&mut c, "listen/endpoints", "[]")?;
+                set(
+                    &mut c,
+                    "connect/retry",
+                    "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}",
+                )?;
+                c
+            }
+        };
+        let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+        if let Some(l) = &self.listen {
+            set(&mut c, "listen/endpoints", &list(l))?;
+        }
+        if let Some(l) = &self.connect {
+            set(&mut c, "connect/endpoints", &list(l))?;
+        }
+        Ok(c)
+    }
+
+    /// Opens a zenoh session with this config.
+    pub fn open(&self) -> Result<zenoh::Session> {
+        let c = self.to_zenoh()?;
+        zenoh::open(c)
+            .wait()
+            .map_err(|e| Error::other(format!("cannot open a zenoh session ({}): {e}", self.describe())))
+    }
+
+    /// A short description for messages: the file, or the endpoints.
+    pub fn describe(&self) -> String {
+        let mut parts = Vec::new();
+        if let Some(p) = &self.zenoh_config {
+            parts.push(format!("zenoh config {}", p.display()));
+        }
+        if let Some(l) = &self.listen {
+            parts.push(format!("listening on {}", l.join(", ")));
+        }
+        if let Some(c) = &self.connect {
+            parts.push(format!("connecting to {}", c.join(", ")));
+        }
+        if parts.is_empty() {
+            "zenoh defaults".into()
+        } else {
+            parts.join("; ")
+        }
+    }
+}
+
+/// Prints a log line of the zenoh plugin on stderr.
+pub fn log(msg: impl AsRef<str>) {
+    eprintln!("[wmrun zenoh] {}", msg.as_ref());
+}
+
+/// Why a request got no usable answer.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RequestError {
+    /// No simulator answered: it is gone, or did not answer within the timeout.
+    Lost(String),
+    /// The simulator answered with an error.
+    Remote {
+        /// The error code.
+        code: crate::protocol::ErrorCode,
+        /// Its message.
+        message: String,
+    },
+    /// The answer could not be used (decoded but wrong, or the caller's handler failed).
+    Failed(Error),
+}
+
+impl RequestError {
+    /// As a wm-core error about simulator `sim`.
+    pub fn into_error(self, sim: &str) -> Error {
+        match self {
+            RequestError::Lost(why) => Error::other(format!("simulator `{sim}`: {why}")),
+            RequestError::Remote { code, message } => code.to_error(sim, &message),
+            RequestError::Failed(e) => e,
+        }
+    }
+}
+
+struct Claim {
+    envs: usize,
+    _token: LivelinessToken,
+}
+
+/// One agent: a zenoh session, an id that simulators see in every request, and the
+/// simulators this process's envs hold. Every env of a process with the same [`NetConfig`]
+/// shares one agent ([`Agent::shared`]).
+pub struct Agent {
+    session: zenoh::Session,
+    id: u64,
+    name: String,
+    net: NetConfig,
+    seq: AtomicU64,
+    claims: Mutex<HashMap<String, Claim>>,
+    /// Replies this agent rejected.
+    pub rejections: Rejections,
+}
+
+impl std::fmt::Debug for Agent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Agent")
+            .field("id", &self.id)
+            .field("name", &self.name)
+            .finish()
+    }
+}
+
+/// A fresh random non-zero id.
+pub fn random_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u64(COUNTER.fetch_add(1, Ordering::Relaxed));
+    h.write_u32(std::process::id());
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0),
+    );
+    h.finish().max(1)
+}
+
+impl Agent {
+    /// A new agent with its own session and id.
+    pub fn open(net: &NetConfig) -> Result<Arc<Agent>> {
+        let session = net.open()?;
+        let id = random_id();
+        Ok(Arc::new(Agent {
+            session,
+            id,
+            name: format!("wmrun pid {} agent {id:016x}", std::process::id()),
+            net: net.clone(),
+            seq: AtomicU64::new(0),
+            claims: Mutex::new(HashMap::new()),
+            rejections: Rejections::default(),
+        }))
+    }
+
+    /// The process's agent for `net`, opened on first use.
+    pub fn shared(net: &NetConfig) -> Result<Arc<Agent>> {
+        static AGENTS: OnceLock<Mutex<HashMap<NetConfig, Arc<Agent>>>> = OnceLock::new();
+        let mut map = AGENTS.get_or_init(Default::default).lock().expect("agent table");
+        if let Some(a) = map.get(net) {
+            return Ok(a.clone());
+        }
+        let a = Agent::open(net)?;
+        map.insert(net.clone(), a.clone());
+        Ok(a)
+    }
+
+    /// The id simulators see.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    /// The name shown in "busy" errors.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The network settings.
+    pub fn net(&self) -> &NetConfig {
+        &self.net
+    }
+
+    /// The zenoh session.
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
+    /// The live simulators whose name matches `target` (a name or a pattern), sorted, as
+    /// their liveliness tokens say, waiting at most `timeout` for the answers.
+    pub fn list_sims(&self, target: &str, timeout: Duration) -> Result<Vec<String>> {
+        let chunk = pattern_chunk(target)?;
+        let replies = self
+            .session
+            .liveliness()
+            .get(alive_key(&chunk))
+            .timeout(timeout)
+            .wait()
+            .map_err(|e| Error::other(format!("liveliness query for `{target}` failed: {e}")))?;
+        let deadline = Instant::now() + timeout;
+        let mut names = Vec::new();
+        while let Ok(Some(reply)) = replies.recv_deadline(deadline) {
+            if let Ok(sample) = reply.result() {
+                let k = sample.key_expr().as_str();
+                let name = k
+                    .strip_prefix(&format!("{NAMESPACE}/"))
+                    .and_then(|r| r.strip_suffix("/alive"));
+                if let Some(n) = name.filter(|n| !n.contains('/') && matches(target, n)) {
+                    names.push(n.to_string());
+                }
+            }
+        }
+        names.sort();
+        names.dedup();
+        Ok(names)
+    }
+
+    /// How many envs of this process hold `sim`.
+    pub fn claims(&self, sim: &str) -> usize {
+        self.claims.lock().expect("claims").get(sim).map_or(0, |c| c.envs)
+    }
+
+    /// Records that one more env of this process holds `sim`, declaring the agent's
+    /// liveliness token for it on the first. With `exclusive`, fails (false) when another env
+    /// already holds it.
+    pub fn claim(&self, sim: &str, exclusive: bool) -> Result<bool> {
+        let mut claims = self.claims.lock().expect("claims");
+        if let Some(c) = claims.get_mut(sim) {
+            if exclusive {
+                return Ok(false);
+            }
+            c.envs += 1;
+            return Ok(true);
+        }
+        let token = self
+            .session
+            .liveliness()
+            .declare_token(agent_key(sim, self.id))
+            .wait()
+            .map_err(|e| Error::other(format!("cannot declare the agent token for `{sim}`: {e}")))?;
+        claims.insert(sim.to_string(), Claim { envs: 1, _token: token });
+        Ok(true)
+    }
+
+    /// Undoes one [`Agent::claim`]; the last one withdraws the agent's token.
+    pub fn release(&self, sim: &str) {
+        let mut claims = self.claims.lock().expect("claims");
+        if let Some(c) = claims.get_mut(sim) {
+            c.envs -= 1;
+            if c.envs == 0 {
+                claims.remove(sim);
+            }
+        }
+    }
+
+    /// Sends `body` to simulator `sim` and hands the first valid reply of kind `want` (or an
+    /// error reply) to `on_reply`. Replies that do not decode, have another sequence number or
+    /// kind are rejected, logged and counted; no valid reply within `timeout` (or the query
+    /// ending without one, as when the simulator is gone) is [`RequestError::Lost`].
+    pub fn request<T>(
+        &self,
+        sim: &str,
+        body: &Body<'_>,
+        want: Kind,
+        timeout: Duration,
+        limits: Limits,
+        on_reply: impl FnOnce(Message<'_>) -> Result<T>,
+    ) -> std::result::Result<T, RequestError> {
+        let op = body.kind().op().expect("a request kind");
+        let seq = self.seq.fetch_add(1, Ordering::Relaxed) + 1;
+        let payload = encode(seq, self.id, body);
+        let replies = self
+            .session
+            .get(key(sim, op))
+            .payload(payload)
+            .consolidation(ConsolidationMode::None)
+            .target(QueryTarget::All)
+            .express(true)
+            .timeout(timeout)
+            .wait()
+            .map_err(|e| RequestError::Lost(format!("cannot send the {op} request: {e}")))?;
+        let deadline = Instant::now() + timeout;
+        let mut on_reply = Some(on_reply);
+        let mut rejected = None;
+        loop {
+            let reply = match replies.recv_deadline(deadline) {
+                Ok(Some(r)) => r,
+                Ok(None) => {
+                    return Err(RequestError::Lost(format!(
+                        "no reply to {op} within {:.1} s{}",
+                        timeout.as_secs_f64(),
+                        rejected.map(|r| format!(" ({r})")).unwrap_or_default()
+                    )));
+                }
+                Err(_) => {
+                    return Err(RequestError::Lost(format!(
+                        "no simulator answered the {op} request (it is not running, or unreachable){}",
+                        rejected.map(|r| format!("; {r}")).unwrap_or_default()
+                    )));
+                }
+            };
+            let sample = match reply.result() {
+                Ok(s) => s,
+                Err(e) => {
+                    let why = format!(
+                        "a zenoh error reply: {}",
+                        String::from_utf8_lossy(&e.payload().to_bytes())
+                    );
+                    self.reject(sim, Reason::Malformed, &why);
+                    rejected = Some(why);
+                    continue;
+                }
+            };
+            let bytes = sample.payload().to_bytes();
+            match decode(&bytes, limits) {
+                Ok(m) if m.header.seq != seq || m.header.agent != self.id => {
+                    let why = format!(
+                        "a reply for request {} of agent {:016x}, not {seq} of {:016x}",
+                        m.header.seq, m.header.agent, self.id
+                    );
+                    self.reject(sim, Reason::Unexpected, &why);
+                    rejected = Some(why);
+                }
+                Ok(Message {
+                    body: Body::Error { code, message },
+                    ..
+                }) => return Err(RequestError::Remote { code, message }),
+                Ok(m) if m.header.kind == want => {
+                    let f = on_reply.take().expect("called once");
+                    return f(m).map_err(RequestError::Failed);
+                }
+                Ok(m) => {
+                    let why = format!("a {:?} reply to a {op} request (expected {want:?})", m.header.kind);
+                    self.reject(sim, Reason::Unexpected, &why);
+                    rejected = Some(why);
+                }
+                Err(e) => {
+                    self.reject_decode(sim, &e);
+                    if e.reason() == Reason::Version {
+                        // Waiting longer cannot help: say so now.
+                        return Err(RequestError::Failed(Error::other(format!("simulator `{sim}`: {e}"))));
+                    }
+                    rejected = Some(e.to_string());
+                }
+            }
+        }
+    }
+
+    fn reject_decode(&self, sim: &str, e: &DecodeError) {
+        self.reject(sim, e.reason(), &e.to_string());
+    }
+
+    fn reject(&self, sim: &str, reason: Reason, why: &str) {
+        let n = self.rejections.count(reason);
+        log(format!(
+            "rejected a reply from simulator `{sim}` ({}): {why} [{n} rejected so far]",
+            reason.name()
+        ));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn patterns_match_like_globs() {
+        assert!(matches("*", "anything"));
+        assert!(matches("car-*", "car-1"));
+        assert!(matches("car-*", "car-"));
+        assert!(!matches("car-*", "bus-1"));
+        assert!(matches("*-sim", "a-sim"));
+        assert!(matches("a*b*c", "aXXbYYc"));
+        assert!(!matches("a*b*c", "aXXcYYb"));
+        assert!(matches("exact", "exact") && !matches("exact", "exact2"));
+        assert_eq!(pattern_chunk("*").unwrap(), "*");
+        assert_eq!(pattern_chunk("car-*").unwrap(), "car-$*");
+        assert!(pattern_chunk("a/b").is_err() && pattern_chunk("a**").is_err());
+        assert!(check_sim_name("ok_name-1.2").is_ok());
+        for bad in ["", "a b", "a/b", "a*", "a$b", "a?", "#", "@x"] {
+            assert!(check_sim_name(bad).is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn agent_keys_round_trip() {
+        let k = agent_key("sim", 0xabc);
+        assert_eq!(k, "wmrun/sim/agent/0000000000000abc");
+        assert_eq!(agent_of_key(&k), Some(0xabc));
+        assert_eq!(agent_of_key("wmrun/sim/agent/zz"), None);
+    }
+
+    #[test]
+    fn default_config_is_a_loopback_peer_and_files_are_read() {
+        let net = NetConfig {
+            zenoh_config: None,
+            listen: Some(vec!["tcp/127.0.0.1:7999".into()]),
+            connect: None,
+        };
+        let c = net.to_zenoh().unwrap();
+        assert_eq!(c.get_json("mode").unwrap(), "\"peer\"");
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert!(c.get_json("listen/endpoints").unwrap().contains("127.0.0.1:7999"));
+        let dir = std::env::temp_dir().join(format!("wmrun-zenoh-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("z.json5");
+        std::fs::write(&f, "{ mode: 'client', connect: { endpoints: ['tcp/127.0.0.1:7998'] } }").unwrap();
+        let c = NetConfig {
+            zenoh_config: Some(f.clone()),
+            ..Default::default()
+        }
+        .to_zenoh()
+        .unwrap();
+        assert_eq!(c.get_json("mode").unwrap(), "\"client\"");
+        std::fs::write(&f, "{ mode: ").unwrap();
+        let e = NetConfig {
+            zenoh_config: Some(f),
+            ..Default::default()
+        }
+        .to_zenoh()
+        .unwrap_err();
+        assert!(e.to_string().contains("cannot load zenoh config"), "{e}");
+    }
+}

@@ -1,0 +1,620 @@
+//! [`Server`]: any wmrun [`Env`] exposed as a simulator on the zenoh network
+//! (`wmrun serve --env ENV --name SIM`).
+//!
+//! In **lockstep** mode one queryable on `wmrun/<sim>/*` answers `spec`, `open`, `reset`,
+//! `step`, `render` and `close` requests, in the zenoh thread that delivers them (no hand-off,
+//! so a step costs one network round trip plus the env's own time). One agent at a time drives
+//! the simulator: `open` by another agent is refused with a "busy" error until the owner closes,
+//! or its liveliness token `wmrun/<sim>/agent/<id>` disappears (its process ended), or it sent
+//! nothing for [`ServeOptions::takeover_after`] without ever showing a token.
+//!
+//! In **streaming** mode a thread steps the env at [`ServeOptions::rate_hz`], applying the
+//! latest action received on `wmrun/<sim>/stream/action` (none before the first: the current
+//! observation is republished), publishes every observation on `wmrun/<sim>/stream/obs`, and
+//! resets by itself when an episode ends.
+//!
+//! Requests that do not decode are answered with an error, logged and counted
+//! ([`Server::rejections`]); the env is always called through an [`EnvGuard`].
+
+use crate::net::{NAMESPACE, NetConfig, agent_of_key, alive_key, key, log, stream_action_key, stream_obs_key};
+use crate::protocol::{
+    Body, ErrorCode, HEADER_LEN, Kind, Limits, Message, Mode, Reason, Rejections, SimInfo, VERSION, WireTensor, decode,
+    encode,
+};
+use std::collections::HashSet;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use wm_core::{Env, EnvGuard, EnvSpec, Error, Info, Result, Tensor};
+use zenoh::Wait;
+use zenoh::query::Query;
+use zenoh::sample::SampleKind;
+
+/// How to serve an env.
+#[derive(Clone, Debug)]
+pub struct ServeOptions {
+    /// The simulator's name (one key chunk).
+    pub name: String,
+    /// Network settings; `listen` defaults to [`crate::net::DEFAULT_ENDPOINT`] when neither
+    /// it nor a config file is given.
+    pub net: NetConfig,
+    /// Lockstep (default) or streaming.
+    pub mode: Mode,
+    /// Streaming: observations per second.
+    pub rate_hz: f64,
+    /// Streaming: the seed of the first reset.
+    pub seed: Option<u64>,
+    /// Decoder limits.
+    pub limits: Limits,
+    /// An owner that never showed a liveliness token loses the simulator to another agent
+    /// after this long without a request.
+    pub takeover_after: Duration,
+}
+
+impl ServeOptions {
+    /// Lockstep serving of `name` with the default loopback endpoint.
+    pub fn new(name: &str) -> Self {
+        ServeOptions {
+            name: name.to_string(),
+            net: NetConfig::default(),
+            mode: Mode::Lockstep,
+            rate_hz: 50.0,
+            seed: None,
+            limits: Limits::default(),
+            takeover_after: Duration::from_secs(10),
+        }
+    }
+}
+
+struct Owner {
+    id: u64,
+    name: String,
+    last_seen: Instant,
+    token_seen: bool,
+}
+
+struct State {
+    name: String,
+    env: EnvGuard<Box<dyn Env>>,
+    info: SimInfo,
+    obs: Tensor,
+    action: Tensor,
+    frame: Option<Tensor>,
+    owner: Option<Owner>,
+    live_agents: HashSet<u64>,
+    episode: u64,
+    takeover_after: Duration,
+}
+
+/// A served env. Dropping it (or [`Server::stop`]) withdraws the simulator.
+pub struct Server {
+    name: String,
+    endpoints: Vec<String>,
+    rejections: Arc<Rejections>,
+    stop: Arc<AtomicBool>,
+    stream: Option<JoinHandle<()>>,
+    session: zenoh::Session,
+    _parts: Vec<Box<dyn Send + Sync>>,
+}
+
+impl std::fmt::Debug for Server {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Server").field("name", &self.name).finish()
+    }
+}
+
+fn error_reply(seq: u64, agent: u64, code: ErrorCode, message: String) -> Vec<u8> {
+    encode(seq, agent, &Body::Error { code, message })
+}
+
+/// The sequence number and agent of a request too broken to decode, if its header is there.
+fn header_ids(bytes: &[u8]) -> (u64, u64) {
+    if bytes.len() >= HEADER_LEN {
+        let seq = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
+        let agent = u64::from_le_bytes(bytes[16..24].try_into().expect("8 bytes"));
+        (seq, agent)
+    } else {
+        (0, 0)
+    }
+}
+
+impl State {
+    /// The reply to one request (`op` is the key's last chunk).
+    fn handle(&mut self, op: &str, bytes: &[u8], limits: Limits, rejections: &Rejections) -> Vec<u8> {
+        let (seq0, agent0) = header_ids(bytes);
+        let m = match decode(bytes, limits) {
+            Ok(m) => m,
+            Err(e) => {
+                let n = rejections.count(e.reason());
+                log(format!(
+                    "simulator `{}` rejected a {op} request ({}): {e} [{n} rejected so far]",
+                    self.name,
+                    e.reason().name()
+                ));
+                let code = if e.reason() == Reason::Version {
+                    ErrorCode::Version
+                } else {
+                    ErrorCode::Malformed
+                };
+                return error_reply(seq0, agent0, code, e.to_string());
+            }
+        };
+        let Message { header, body } = m;
+        if Kind::from_op(op) != Some(header.kind) {
+            let n = rejections.count(Reason::Unexpected);
+            let why = format!("a {:?} message sent to key `{op}`", header.kind);
+            log(format!(
+                "simulator `{}` rejected a request (unexpected): {why} [{n} rejected so far]",
+                self.name
+            ));
+            return error_reply(header.seq, header.agent, ErrorCode::Malformed, why);
+        }
+        let (seq, agent) = (header.seq, header.agent);
+        let err = |code: ErrorCode, message: String| error_reply(seq, agent, code, message);
+        let env_err = |e: Error| error_reply(seq, agent, ErrorCode::of_error(&e), e.to_string());
+        match body {
+            Body::SpecRequest => return encode(seq, agent, &Body::Spec(Box::new(self.info.clone()))),
+            Body::Close => {
+                if self.owner.as_ref().is_some_and(|o| o.id == agent) {
+                    let o = self.owner.take().expect("checked");
+                    log(format!("simulator `{}`: {} closed; free", self.name, o.name));
+                }
+                return encode(seq, agent, &Body::Ok);
+            }
+            _ => {}
+        }
+        if self.info.mode == Mode::Streaming {
+            return err(
+                ErrorCode::Unsupported,
+                format!(
+                    "simulator `{}` streams: subscribe to {} and publish actions on {}",
+                    self.name,
+                    stream_obs_key(&self.name),
+                    stream_action_key(&self.name)
+                ),
+            );
+        }
+        if let Body::Open { name: who } = body {
+            return match self.try_open(agent, who) {
+                Ok(()) => encode(seq, agent, &Body::Ok),
+                Err(m) => err(ErrorCode::Busy, m),
+            };
+        }
+        match &mut self.owner {
+            None => {
+                return err(
+                    ErrorCode::NotOpen,
+                    "no agent has opened this simulator: send an open request first".into(),
+                );
+            }
+            Some(o) if o.id != agent => return err(ErrorCode::Busy, busy_message(o)),
+            Some(o) => o.last_seen = Instant::now(),
+        }
+        match body {
+            Body::Reset { seed, options } => match self.env.reset(seed, &options, self.obs.view_mut()) {
+                Ok(info) => {
+                    self.episode += 1;
+                    encode(
+                        seq,
+                        agent,
+                        &Body::ResetReply {
+                            episode: self.episode,
+                            obs: WireTensor::View(self.obs.view()),
+                            info,
+                        },
+                    )
+                }
+                Err(e) => env_err(e),
+            },
+            Body::Step { episode, action } => {
+                if episode != self.episode {
+                    return err(
+                        ErrorCode::Stale,
+                        format!(
+                            "this step is for episode {episode}, but episode {} is current (the simulator was reset \
+                             since)",
+                            self.episode
+                        ),
+                    );
+                }
+                if let Err(e) = action.write_into(&mut self.action.view_mut()) {
+                    return env_err(e);
+                }
+                match self.env.step(self.action.view(), self.obs.view_mut()) {
+                    Ok(t) => encode(
+                        seq,
+                        agent,
+                        &Body::StepReply {
+                            reward: t.reward,
+                            terminated: t.terminated,
+                            truncated: t.truncated,
+                            obs: WireTensor::View(self.obs.view()),
+                            info: t.info,
+                        },
+                    ),
+                    Err(e) => env_err(e),
+                }
+            }
+            Body::Render => {
+                let Some(frame) = self.frame.as_mut() else {
+                    return err(
+                        ErrorCode::Unsupported,
+                        format!("env `{}` does not render", self.info.spec.id),
+                    );
+                };
+                match self.env.render(frame.view_mut()) {
+                    Ok(()) => encode(
+                        seq,
+                        agent,
+                        &Body::Frame {
+                            frame: WireTensor::View(frame.view()),
+                        },
+                    ),
+                    Err(e) => env_err(e),
+                }
+            }
+            other => err(
+                ErrorCode::Malformed,
+                format!("a {:?} message is not a request", other.kind()),
+            ),
+        }
+    }
+
+    fn try_open(&mut self, agent: u64, who: String) -> std::result::Result<(), String> {
+        let live = self.live_agents.contains(&agent);
+        if let Some(o) = &mut self.owner {
+            if o.id == agent {
+                o.last_seen = Instant::now();
+                o.token_seen |= live;
+                return Ok(());
+            }
+            let gone =
+                !self.live_agents.contains(&o.id) && (o.token_seen || o.last_seen.elapsed() > self.takeover_after);
+            if !gone {
+                return Err(busy_message(o));
+            }
+            log(format!(
+                "simulator `{}`: {} left without closing; {who} takes over",
+                self.name, o.name
+            ));
+        }
+        log(format!("simulator `{}`: driven by {who}", self.name));
+        self.owner = Some(Owner {
+            id: agent,
+            name: who,
+            last_seen: Instant::now(),
+            token_seen: live,
+        });
+        Ok(())
+    }
+
+    fn agent_event(&mut self, id: u64, alive: bool) {
+        if alive {
+            self.live_agents.insert(id);
+            if let Some(o) = self.owner.as_mut().filter(|o| o.id == id) {
+                o.token_seen = true;
+            }
+        } else {
+            self.live_agents.remove(&id);
+            if self.owner.as_ref().is_some_and(|o| o.id == id) {
+                let o = self.owner.take().expect("checked");
+                log(format!("simulator `{}`: {} is gone; free", self.name, o.name));
+            }
+        }
+    }
+}
+
+fn busy_message(o: &Owner) -> String {
+    format!(
+        "busy: {} drives this lockstep simulator (one agent at a time); start another simulator or wait until that \
+         agent closes",
+        o.name
+    )
+}
+
+impl Server {
+    /// Serves `env` under `opts.name` and returns once the simulator is reachable.
+    pub fn start(env: Box<dyn Env>, opts: ServeOptions) -> Result<Server> {
+        crate::net::check_sim_name(&opts.name).map_err(|e| Error::config("name", e.to_string()))?;
+        if opts.mode == Mode::Streaming && !(opts.rate_hz.is_finite() && opts.rate_hz > 0.0) {
+            return Err(Error::config(
+                "rate",
+                format!("must be a positive rate in Hz, got {}", opts.rate_hz),
+            ));
+        }
+        let env = EnvGuard::new(env)?;
+        let spec: EnvSpec = env.spec_ref().clone();
+        let mut net = opts.net.clone();
+        if net.zenoh_config.is_none() && net.listen.is_none() {
+            net.listen = Some(vec![crate::net::DEFAULT_ENDPOINT.to_string()]);
+        }
+        let session = net.open()?;
+        let endpoints = net.listen.clone().unwrap_or_default();
+        let info = SimInfo {
+            protocol: VERSION,
+            mode: opts.mode,
+            rate_hz: (opts.mode == Mode::Streaming).then_some(opts.rate_hz),
+            spec: spec.clone(),
+        };
+        let state = Arc::new(Mutex::new(State {
+            name: opts.name.clone(),
+            obs: spec.observation_space.zeros(),
+            action: spec.action_space.zeros(),
+            frame: spec
+                .render_size
+                .map(|[h, w]| Tensor::zeros(wm_core::DType::U8, &[h, w, 3])),
+            env,
+            info,
+            owner: None,
+            live_agents: HashSet::new(),
+            episode: 0,
+            takeover_after: opts.takeover_after,
+        }));
+        let rejections = Arc::new(Rejections::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let zerr = |what: &str, e: zenoh::Error| Error::other(format!("simulator `{}`: cannot {what}: {e}", opts.name));
+        let mut parts: Vec<Box<dyn Send + Sync>> = Vec::new();
+
+        let (st, rj, limits) = (state.clone(), rejections.clone(), opts.limits);
+        let prefix = format!("{NAMESPACE}/{}/", opts.name);
+        let queryable = session
+            .declare_queryable(key(&opts.name, "*"))
+            .callback(move |query: Query| {
+                let op = query
+                    .key_expr()
+                    .as_str()
+                    .strip_prefix(prefix.as_str())
+                    .unwrap_or("")
+                    .to_string();
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let reply = match st.lock() {
+                    Ok(mut s) => s.handle(&op, &bytes, limits, &rj),
+                    Err(_) => {
+                        let (seq, agent) = header_ids(&bytes);
+                        error_reply(
+                            seq,
+                            agent,
+                            ErrorCode::Env,
+                            "the simulator's env panicked earlier".into(),
+                        )
+                    }
+                };
+                if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+                    log(format!("cannot send a reply: {e}"));
+                }
+            })
+            .wait()
+            .map_err(|e| zerr("declare its queryable", e))?;
+        parts.push(Box::new(queryable));
+
+        let st = state.clone();
+        let agents = session
+            .liveliness()
+            .declare_subscriber(format!("{NAMESPACE}/{}/agent/*", opts.name))
+            .history(true)
+            .callback(move |sample| {
+                if let Some(id) = agent_of_key(sample.key_expr().as_str())
+                    && let Ok(mut s) = st.lock()
+                {
+                    s.agent_event(id, sample.kind() == SampleKind::Put);
+                }
+            })
+            .wait()
+            .map_err(|e| zerr("watch agent tokens", e))?;
+        parts.push(Box::new(agents));
+
+        let stream = if opts.mode == Mode::Streaming {
+            Some(start_streaming(
+                &session,
+                &opts,
+                state.clone(),
+                rejections.clone(),
+                stop.clone(),
+            )?)
+        } else {
+            None
+        };
+
+        let token = session
+            .liveliness()
+            .declare_token(alive_key(&opts.name))
+            .wait()
+            .map_err(|e| zerr("declare its liveliness token", e))?;
+        parts.push(Box::new(token));
+        Ok(Server {
+            name: opts.name,
+            endpoints,
+            rejections,
+            stop,
+            stream,
+            session,
+            _parts: parts,
+        })
+    }
+
+    /// The simulator's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The endpoints it listens on.
+    pub fn endpoints(&self) -> &[String] {
+        &self.endpoints
+    }
+
+    /// Requests (and streamed actions) rejected so far.
+    pub fn rejections(&self) -> &Rejections {
+        &self.rejections
+    }
+
+    /// The zenoh session (for tests that send raw bytes).
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
+    /// Withdraws the simulator: its token, queryable and streaming thread go away.
+    pub fn stop(mut self) {
+        self.shutdown();
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.stream.take() {
+            let _ = t.join();
+        }
+        self._parts.clear();
+        let _ = self.session.close().wait();
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+/// The streaming loop: reset, then at every tick step with the latest action and publish.
+fn start_streaming(
+    session: &zenoh::Session,
+    opts: &ServeOptions,
+    state: Arc<Mutex<State>>,
+    rejections: Arc<Rejections>,
+    stop: Arc<AtomicBool>,
+) -> Result<JoinHandle<()>> {
+    let zerr = |what: &str, e: zenoh::Error| Error::other(format!("simulator `{}`: cannot {what}: {e}", opts.name));
+    // The latest action: (agent, seq, action).
+    let latest: Arc<Mutex<Option<(u64, u64, Tensor)>>> = Arc::new(Mutex::new(None));
+    let (lt, rj, limits, name) = (latest.clone(), rejections.clone(), opts.limits, opts.name.clone());
+    let action_space = state.lock().expect("fresh").info.spec.action_space.clone();
+    let subscriber = session
+        .declare_subscriber(stream_action_key(&opts.name))
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes();
+            let why = match decode(&bytes, limits) {
+                Ok(Message {
+                    header,
+                    body: Body::StreamAction { action },
+                }) => {
+                    let mut buf = action_space.zeros();
+                    match action.write_into(&mut buf.view_mut()) {
+                        Ok(()) => {
+                            let mut l = lt.lock().expect("latest action");
+                            let newer = l.as_ref().is_none_or(|(a, s, _)| *a != header.agent || header.seq > *s);
+                            if newer {
+                                *l = Some((header.agent, header.seq, buf));
+                            }
+                            return;
+                        }
+                        Err(e) => (Reason::Unexpected, e.to_string()),
+                    }
+                }
+                Ok(m) => (
+                    Reason::Unexpected,
+                    format!("a {:?} message on the action topic", m.header.kind),
+                ),
+                Err(e) => (e.reason(), e.to_string()),
+            };
+            let n = rj.count(why.0);
+            log(format!(
+                "simulator `{name}` rejected a streamed action ({}): {} [{n} rejected so far]",
+                why.0.name(),
+                why.1
+            ));
+        })
+        .wait()
+        .map_err(|e| zerr("subscribe to actions", e))?;
+    let publisher = session
+        .declare_publisher(stream_obs_key(&opts.name))
+        .express(true)
+        .wait()
+        .map_err(|e| zerr("declare its observation publisher", e))?;
+    let period = Duration::from_secs_f64(1.0 / opts.rate_hz);
+    let seed = opts.seed;
+    let name = opts.name.clone();
+    std::thread::Builder::new()
+        .name(format!("wmrun-stream-{name}"))
+        .spawn(move || {
+            let _subscriber = subscriber;
+            let mut s = state.lock().expect("fresh");
+            let mut obs_seq = 0u64;
+            let mut publish = |s: &State, step: u64, action_seq: u64, t: &wm_core::Transition| {
+                obs_seq += 1;
+                let body = Body::StreamObs {
+                    episode: s.episode,
+                    step,
+                    action_seq,
+                    reward: t.reward,
+                    terminated: t.terminated,
+                    truncated: t.truncated,
+                    obs: WireTensor::View(s.obs.view()),
+                    info: t.info.clone(),
+                };
+                if let Err(e) = publisher.put(encode(obs_seq, 0, &body)).wait() {
+                    log(format!("simulator `{name}`: cannot publish an observation: {e}"));
+                }
+            };
+            let reset = |s: &mut State, seed: Option<u64>| -> bool {
+                let State { env, obs, .. } = s;
+                match env.reset(seed, &Info::new(), obs.view_mut()) {
+                    Ok(_) => {
+                        s.episode += 1;
+                        true
+                    }
+                    Err(e) => {
+                        log(format!("simulator `{}`: reset failed: {e}", s.name));
+                        false
+                    }
+                }
+            };
+            if !reset(&mut s, seed) {
+                return;
+            }
+            drop(s);
+            let mut step = 0u64;
+            let mut next = Instant::now();
+            while !stop.load(Ordering::Relaxed) {
+                let action = latest
+                    .lock()
+                    .expect("latest action")
+                    .as_ref()
+                    .map(|(_, q, a)| (*q, a.clone()));
+                let mut s = state.lock().expect("state");
+                match action {
+                    None => publish(&s, step, 0, &wm_core::Transition::default()),
+                    Some((q, a)) => {
+                        let State { env, obs, .. } = &mut *s;
+                        match env.step(a.view(), obs.view_mut()) {
+                            Ok(t) => {
+                                step += 1;
+                                publish(&s, step, q, &t);
+                                if t.done() {
+                                    if !reset(&mut s, None) {
+                                        return;
+                                    }
+                                    step = 0;
+                                    publish(&s, step, q, &wm_core::Transition::default());
+                                }
+                            }
+                            Err(e) => {
+                                log(format!("simulator `{}`: step failed: {e}; resetting", s.name));
+                                if !reset(&mut s, None) {
+                                    return;
+                                }
+                                step = 0;
+                            }
+                        }
+                    }
+                }
+                drop(s);
+                next += period;
+                let now = Instant::now();
+                if next > now {
+                    std::thread::sleep(next - now);
+                } else {
+                    next = now;
+                }
+            }
+        })
+        .map_err(|e| Error::other(format!("cannot start the streaming thread: {e}")))
+}

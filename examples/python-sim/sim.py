@@ -1,0 +1,268 @@
+#!/usr/bin/env python3
+"""An external simulator for wmrun: a gymnasium env (CarRacing-v3 by default, highway-env by
+option) served over zenoh with the wmrun protocol (docs/PROTOCOL.md). See README.md.
+
+    python sim.py --name car-0                       # lockstep, tcp/127.0.0.1:7447
+    python sim.py --name hw --env highway-fast-v0 --listen tcp/127.0.0.1:7448
+    python sim.py --name live --mode streaming --rate 50
+"""
+
+import argparse
+import sys
+import threading
+import time
+
+import gymnasium as gym
+import numpy as np
+import zenoh
+
+import wmrun_zenoh as wz
+
+
+def log(msg):
+    print(f"[python-sim] {msg}", file=sys.stderr, flush=True)
+
+
+def bound(values):
+    v = [float(x) for x in np.asarray(values, dtype=np.float64).ravel()]
+    v = [x if np.isfinite(x) else ("inf" if x > 0 else "-inf") for x in v]
+    return v[0] if all(x == v[0] for x in v) else v
+
+
+def space_json(space):
+    """A gymnasium space in wmrun's spec JSON, and the numpy dtype of its values on the wire."""
+    if isinstance(space, gym.spaces.Box):
+        wire = {np.dtype(np.uint8): "u8"}.get(space.dtype, "f32" if space.dtype.kind == "f" else "i64")
+        dtype = {"u8": np.uint8, "f32": np.float32, "i64": np.int64}[wire]
+        return {"type": "box", "shape": list(space.shape), "dtype": wire,
+                "low": bound(space.low), "high": bound(space.high)}, dtype
+    if isinstance(space, gym.spaces.Discrete):
+        return {"type": "discrete", "n": int(space.n), "start": int(space.start)}, np.int64
+    if isinstance(space, gym.spaces.MultiDiscrete):
+        return {"type": "multi_discrete", "nvec": [int(n) for n in space.nvec.ravel()]}, np.int64
+    raise SystemExit(f"unsupported space {space}: use Box, Discrete or MultiDiscrete")
+
+
+def make_env(env_id, render):
+    kwargs = {"render_mode": "rgb_array"} if render else {}
+    if env_id not in gym.registry:
+        import highway_env  # noqa: F401  (registers highway-fast-v0 and friends)
+        gym.register_envs(highway_env)
+    return gym.make(env_id, **kwargs)
+
+
+class Sim:
+    def __init__(self, args):
+        self.args, self.name = args, args.name
+        self.env = make_env(args.env, render=not args.no_render)
+        self.obs_space, self.obs_dtype = space_json(self.env.observation_space)
+        self.act_space, self.act_dtype = space_json(self.env.action_space)
+        obs, _ = self.env.reset(seed=args.seed)
+        render_size = None
+        if not args.no_render:
+            frame = self.env.render()
+            render_size = [int(frame.shape[0]), int(frame.shape[1])]
+        deterministic = args.deterministic if args.deterministic is not None else "CarRacing" in args.env
+        self.info = {"protocol": wz.VERSION, "mode": args.mode,
+                     "rate_hz": args.rate if args.mode == "streaming" else None,
+                     "spec": {"id": args.env, "observation_space": self.obs_space,
+                              "action_space": self.act_space, "render_size": render_size,
+                              "max_episode_steps": self.env.spec.max_episode_steps,
+                              "deterministic": bool(deterministic), "metadata": {}}}
+        self.obs = self.wire_obs(obs)
+        self.episode, self.running = 0, False
+        self.owner = None  # [agent id, name, last request time, token seen]
+        self.live = set()
+        self.lock = threading.Lock()
+        self.rejected = 0
+
+    def wire_obs(self, obs):
+        return np.asarray(obs, dtype=self.obs_dtype).reshape(self.obs_space.get("shape", []))
+
+    def gym_action(self, a):
+        want = self.act_space.get("shape", [len(self.act_space["nvec"])] if "nvec" in self.act_space else [])
+        if list(a.shape) != list(want):
+            raise ValueError(f"action of shape {list(a.shape)}; this simulator wants {want}")
+        if self.act_space["type"] == "discrete":
+            return int(a.reshape(()))
+        return np.array(a, dtype=self.env.action_space.dtype)
+
+    def agent_event(self, sample):
+        agent = int(str(sample.key_expr).rsplit("/", 1)[-1], 16)
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.live.add(agent)
+                if self.owner and self.owner[0] == agent:
+                    self.owner[3] = True
+            else:
+                self.live.discard(agent)
+                if self.owner and self.owner[0] == agent:
+                    log(f"{self.owner[1]} is gone; free")
+                    self.owner = None
+
+    def handle(self, op, payload):
+        seq, agent = wz.header_ids(payload)
+        try:
+            kind, seq, agent, f = wz.decode(payload)
+            if wz.OPS.get(op) != kind:
+                raise wz.ProtocolError("unexpected", f"a {kind} message sent to key `{op}`")
+        except wz.ProtocolError as e:
+            self.rejected += 1
+            log(f"rejected a {op} request ({e.reason}): {e} [{self.rejected} rejected so far]")
+            code = wz.ERRORS["version" if e.reason == "version" else "malformed"]
+            return wz.encode("error", seq, agent, code=code, message=str(e))
+
+        def error(name, message):
+            return wz.encode("error", seq, agent, code=wz.ERRORS[name], message=message)
+
+        if kind == "spec_request":
+            return wz.encode("spec", seq, agent, info=self.info)
+        with self.lock:
+            if kind == "close":
+                if self.owner and self.owner[0] == agent:
+                    log(f"{self.owner[1]} closed; free")
+                    self.owner = None
+                return wz.encode("ok", seq, agent)
+            if self.args.mode == "streaming":
+                return error("unsupported", f"simulator `{self.name}` streams: subscribe to "
+                                            f"{wz.key(self.name, 'stream/obs')}")
+            o = self.owner
+            if kind == "open":
+                gone = o and o[0] not in self.live and (o[3] or time.monotonic() - o[2] > 10)
+                if o and o[0] != agent and not gone:
+                    return error("busy", f"busy: {o[1]} drives this lockstep simulator (one agent at a time)")
+                if not o or o[0] != agent:
+                    log(f"driven by {f['name']}")
+                    self.owner = [agent, f["name"], time.monotonic(), agent in self.live]
+                return wz.encode("ok", seq, agent)
+            if not o:
+                return error("not_open", "no agent has opened this simulator: send an open request first")
+            if o[0] != agent:
+                return error("busy", f"busy: {o[1]} drives this lockstep simulator (one agent at a time)")
+            o[2] = time.monotonic()
+        try:
+            return self.run(kind, seq, agent, f, error)
+        except Exception as e:  # the env failed: tell the agent, keep serving
+            return error("env", f"{type(e).__name__}: {e}")
+
+    def run(self, kind, seq, agent, f, error):
+        if kind == "reset":
+            seed = int(f["seed"]) if f["has_seed"] else None
+            obs, info = self.env.reset(seed=seed, options=f["options"] or None)
+            self.obs, self.running = self.wire_obs(obs), True
+            self.episode += 1
+            return wz.encode("reset_reply", seq, agent, episode=self.episode, obs=self.obs, info=info)
+        if kind == "step":
+            if f["episode"] != self.episode:
+                return error("stale", f"this step is for episode {f['episode']}, episode {self.episode} is current")
+            if not self.running:
+                return error("needs_reset", "the episode has ended: reset first")
+            try:
+                action = self.gym_action(f["action"])
+            except ValueError as e:
+                return error("shape", str(e))
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self.obs, self.running = self.wire_obs(obs), not (terminated or truncated)
+            return wz.encode("step_reply", seq, agent, reward=reward, terminated=terminated,
+                             truncated=truncated, obs=self.obs, info=info)
+        if kind == "render":
+            if self.args.no_render:
+                return error("unsupported", "started with --no-render")
+            return wz.encode("frame", seq, agent, frame=np.asarray(self.env.render(), dtype=np.uint8))
+        return error("malformed", f"a {kind} message is not a request")
+
+    def stream(self, session, stop):
+        """Streaming mode: step at --rate with the latest action; reset at episode ends."""
+        latest = [None]  # (agent, seq, action)
+
+        def on_action(sample):
+            try:
+                kind, seq, agent, f = wz.decode(sample.payload.to_bytes())
+                if kind != "stream_action":
+                    raise wz.ProtocolError("unexpected", f"a {kind} message on the action topic")
+                a = self.gym_action(f["action"])
+                if latest[0] is None or latest[0][0] != agent or seq > latest[0][1]:
+                    latest[0] = (agent, seq, a)
+            except (wz.ProtocolError, ValueError) as e:
+                self.rejected += 1
+                log(f"rejected a streamed action: {e} [{self.rejected} rejected so far]")
+
+        sub = session.declare_subscriber(wz.key(self.name, "stream/action"), on_action)
+        pub = session.declare_publisher(wz.key(self.name, "stream/obs"), express=True)
+        self.episode, step, applied, n = 1, 0, 0, 0
+        period, next_t = 1.0 / self.args.rate, time.monotonic()
+        while not stop.is_set():
+            reward, term, trunc, info = 0.0, False, False, {}
+            if latest[0] is not None:
+                _, applied, a = latest[0]
+                obs, reward, term, trunc, info = self.env.step(a)
+                self.obs, step = self.wire_obs(obs), step + 1
+            n += 1
+            pub.put(wz.encode("stream_obs", n, 0, episode=self.episode, step=step, action_seq=applied,
+                              reward=reward, terminated=term, truncated=trunc, obs=self.obs, info=info))
+            if term or trunc:
+                obs, _ = self.env.reset()
+                self.obs, self.episode, step = self.wire_obs(obs), self.episode + 1, 0
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        sub.undeclare()
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--name", required=True, help="the simulator's name (zenoh:<name> in wmrun)")
+    p.add_argument("--env", default="CarRacing-v3", help="gymnasium id (highway-fast-v0 etc. for highway-env)")
+    p.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", default=[], help="endpoint to connect to (a router)")
+    p.add_argument("--zenoh-config", help="a zenoh JSON5 config file (endpoints, TLS, access control)")
+    p.add_argument("--mode", choices=["lockstep", "streaming"], default="lockstep")
+    p.add_argument("--rate", type=float, default=50.0, help="streaming: observations per second")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first reset")
+    p.add_argument("--no-render", action="store_true", help="do not offer render()")
+    p.add_argument("--deterministic", type=lambda s: s.lower() in ("1", "true", "yes"), default=None,
+                   help="declare same seed => same episode (default: true for CarRacing)")
+    args = p.parse_args()
+
+    if args.zenoh_config:
+        conf = zenoh.Config.from_file(args.zenoh_config)
+    else:
+        conf = zenoh.Config()
+        for k, v in [("mode", '"peer"'), ("scouting/multicast/enabled", "false"),
+                     ("scouting/gossip/enabled", "false")]:
+            conf.insert_json5(k, v)
+        args.listen = args.listen or ["tcp/127.0.0.1:7447"]
+    if args.listen:
+        conf.insert_json5("listen/endpoints", wz.json.dumps(args.listen))
+    if args.connect:
+        conf.insert_json5("connect/endpoints", wz.json.dumps(args.connect))
+
+    sim = Sim(args)
+    session = zenoh.open(conf)
+    agents = session.liveliness().declare_subscriber(wz.key(args.name, "agent/*"), sim.agent_event,
+                                                     history=True)
+    queryable = session.declare_queryable(wz.key(args.name, "*"))
+    stop = threading.Event()
+    if args.mode == "streaming":
+        threading.Thread(target=sim.stream, args=(session, stop), daemon=True).start()
+    token = session.liveliness().declare_token(wz.key(args.name, "alive"))
+    print(f"simulator `{args.name}` ({args.env}, {args.mode}) on {', '.join(args.listen or ['the configured endpoints'])}",
+          flush=True)
+    prefix = f"wmrun/{args.name}/"
+    try:
+        while True:
+            query = queryable.recv()
+            op = str(query.key_expr)[len(prefix):]
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            query.reply(query.key_expr, sim.handle(op, payload))
+            query.drop()  # sends the query's final message now, not when it is collected
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop.set()
+        token.undeclare()
+        agents.undeclare()
+        session.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+//! A bounds-checked wrapper over the `gemm` crate (the GEMM candle itself uses; it picks the
+//! widest SIMD kernel of the CPU at run time: AVX-512 on these machines).
+
+/// A strided read-only matrix: element `(i, j)` is `data[i * rs + j * cs]`.
+#[derive(Clone, Copy)]
+pub(crate) struct M<'a> {
+    pub data: &'a [f32],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<'a> M<'a> {
+    /// A row-major matrix with row stride `rs`.
+    pub fn rows(data: &'a [f32], rs: usize) -> Self {
+        M { data, rs, cs: 1 }
+    }
+
+    /// The transpose of a row-major matrix with row stride `rs`.
+    pub fn t(data: &'a [f32], rs: usize) -> Self {
+        M { data, rs: 1, cs: rs }
+    }
+
+    fn check(&self, rows: usize, cols: usize, what: &str) {
+        if rows > 0 && cols > 0 {
+            let last = (rows - 1) * self.rs + (cols - 1) * self.cs;
+            assert!(
+                last < self.data.len(),
+                "gemm: {what} of {rows}x{cols} (strides {}, {}) needs {} values, has {}",
+                self.rs,
+                self.cs,
+                last + 1,
+                self.data.len()
+            );
+        }
+    }
+}
+
+/// `dst[m x n] (row-major, row stride dst_rs) = (accumulate ? dst : 0) + a[m x k] b[k x n]`,
+/// on `threads` threads (1: the calling thread only).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    a: M<'_>,
+    b: M<'_>,
+    accumulate: bool,
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(dst_rs >= n, "gemm: destination rows overlap ({dst_rs} < {n})");
+    assert!((m - 1) * dst_rs + n <= dst.len(), "gemm: destination too small");
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    a.check(m, k, "lhs");
+    b.check(k, n, "rhs");
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: every index the call touches was checked above to lie inside its slice
+    // (`dst` rows do not overlap, `a` and `b` are read only, and `dst` is borrowed mutably so
+    // it cannot alias them). `gemm` computes dst = alpha * dst + beta * a * b, reading dst
+    // only when `read_dst`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            if accumulate { 1.0 } else { 0.0 },
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_a_naive_product_with_strides_and_accumulation() {
+        let (m, n, k) = (5, 7, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        // b stored transposed: b[l][j] = bt[j * k + l]
+        let bt: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.11).cos()).collect();
+        let mut dst = vec![1.0f32; m * (n + 2)];
+        gemm(m, n, k, &mut dst, n + 2, M::rows(&a, k), M::t(&bt, k), true, 1);
+        for i in 0..m {
+            for j in 0..n {
+                let want: f32 = 1.0 + (0..k).map(|l| a[i * k + l] * bt[j * k + l]).sum::<f32>();
+                assert!((dst[i * (n + 2) + j] - want).abs() < 1e-5);
+            }
+            assert_eq!(dst[i * (n + 2) + n], 1.0, "padding untouched");
+        }
+    }
+}

@@ -1,0 +1,284 @@
+//! # wm-nn: fast CPU kernels for candle
+//!
+//! The layers that dominate training the world model and the pixel policies, as candle ops
+//! with a backward, so they mix freely with candle's own ops and autograd:
+//!
+//! - [`conv2d`] and [`conv_transpose2d`] (NCHW, square kernels, bias fused): im2col / col2im
+//!   around one GEMM per block of samples, forward and backward;
+//! - [`lstm`]: the LSTM recurrence over a whole sequence as one op, with its backward through
+//!   time and per-step state resets;
+//! - [`adamw_step`] (and its parts [`grad_norm`], [`adamw_update`]): AdamW with global
+//!   gradient-norm clipping, updating parameters and moments in place.
+//!
+//! Every function takes a [`Backend`]: [`Backend::Fast`] runs these kernels, and
+//! [`Backend::Candle`] runs the same computation in plain candle ops (the reference the tests
+//! compare against, and the fallback). Tensors that are not `f32` on the CPU always take the
+//! candle path.
+//!
+//! GEMMs go through the `gemm` crate (what candle uses), which picks the widest SIMD the CPU
+//! has at run time (AVX-512 on the development machines); the element-wise loops here are
+//! compiled for AVX-512, AVX2 and the baseline and chosen the same way. Threads are rayon's
+//! global pool, so `RAYON_NUM_THREADS` sets them; an op splits its batch into one part per
+//! thread (the first part runs on the calling thread), and small ops run on one thread.
+//! Scratch buffers are kept per thread and reused: the kernels allocate only their outputs.
+
+mod adam;
+mod conv;
+mod gemm;
+mod lstm;
+mod ops;
+mod par;
+mod simd;
+
+pub use adam::{AdamWConfig, adamw_update, grad_norm};
+pub use par::threads;
+
+/// Keeps freed memory for reuse instead of handing it back to the kernel: sets glibc's
+/// `M_MMAP_THRESHOLD` to 32 MiB (its largest allowed value: smaller blocks come from the heap)
+/// and `M_TRIM_THRESHOLD` to 1 GiB, once per process (later calls do nothing; elsewhere than
+/// glibc it does nothing). Training allocates and frees the same
+/// large activation and gradient buffers every step; with glibc's defaults each of them is
+/// a fresh `mmap` whose pages are faulted in and zeroed again, which costs as much as the
+/// arithmetic on this kind of machine (see docs/RESULTS.md). The price: up to 1 GiB of freed
+/// memory stays with the process. The world model calls this when it uses the fast kernels.
+pub fn tune_allocator() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        {
+            unsafe extern "C" {
+                fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
+            }
+            const M_TRIM_THRESHOLD: std::ffi::c_int = -1;
+            const M_MMAP_THRESHOLD: std::ffi::c_int = -3;
+            // SAFETY: mallopt only changes two of glibc's malloc tunables; any value is valid
+            // (it returns 0 and changes nothing for one it refuses).
+            unsafe {
+                mallopt(M_MMAP_THRESHOLD, 32 << 20);
+                mallopt(M_TRIM_THRESHOLD, 1 << 30);
+            }
+        }
+    });
+}
+
+use candle_core::{DType, Device, Result, Tensor, bail};
+use serde::{Deserialize, Serialize};
+
+/// Which implementation an op uses (config value `"fast"` or `"candle"`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// This crate's kernels (f32 CPU tensors; anything else falls back to candle).
+    #[default]
+    Fast,
+    /// Plain candle ops.
+    Candle,
+}
+
+impl Backend {
+    /// Whether this is [`Backend::Candle`].
+    pub fn is_candle(self) -> bool {
+        self == Backend::Candle
+    }
+}
+
+impl std::fmt::Display for Backend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Backend::Fast => "fast",
+            Backend::Candle => "candle",
+        })
+    }
+}
+
+/// Whether the fast kernels can take `t`: f32 on the CPU.
+pub(crate) fn fast_ok(t: &Tensor) -> bool {
+    t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu)
+}
+
+fn bias_or_zeros(b: Option<&Tensor>, n: usize, like: &Tensor) -> Result<Tensor> {
+    match b {
+        Some(b) => {
+            if b.dims() != [n] {
+                bail!("bias of shape {:?}, expected [{n}]", b.dims())
+            }
+            Ok(b.clone())
+        }
+        None => Tensor::zeros(n, like.dtype(), like.device()),
+    }
+}
+
+/// 2-D convolution: `x [B, C_in, H, W]`, `w [C_out, C_in, K, K]`, optional `bias [C_out]`, to
+/// `[B, C_out, (H + 2p - K) / s + 1, (W + 2p - K) / s + 1]` (PyTorch's `conv2d` with one group
+/// and no dilation).
+pub fn conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    backend: Backend,
+) -> Result<Tensor> {
+    if backend.is_candle() || !fast_ok(x) || !fast_ok(w) || bias.is_some_and(|b| !fast_ok(b)) {
+        let y = x.conv2d(w, padding, stride, 1, 1)?;
+        return match bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        };
+    }
+    let b = bias_or_zeros(bias, w.dim(0)?, w)?;
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, ops::Conv2d { stride, padding })
+}
+
+/// 2-D transposed convolution: `x [B, C_in, H, W]`, `w [C_in, C_out, K, K]`, optional
+/// `bias [C_out]`, to `[B, C_out, (H - 1) s - 2p + K + op, (W - 1) s - 2p + K + op]`
+/// (PyTorch's `conv_transpose2d` with one group and no dilation; `output_padding < stride`).
+pub fn conv_transpose2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+    backend: Backend,
+) -> Result<Tensor> {
+    if backend.is_candle() || !fast_ok(x) || !fast_ok(w) || bias.is_some_and(|b| !fast_ok(b)) {
+        let y = x.conv_transpose2d(w, padding, output_padding, stride, 1)?;
+        return match bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        };
+    }
+    let b = bias_or_zeros(bias, w.dim(1)?, w)?;
+    x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        ops::ConvTranspose2d {
+            stride,
+            padding,
+            output_padding,
+        },
+    )
+}
+
+/// What [`lstm`] returns.
+pub struct LstmOutput {
+    /// `[B, T, H]` the hidden state after every step (before any reset by `keep`).
+    pub h: Tensor,
+    /// `[B, T, H]` the cell state after every step (before any reset by `keep`). A constant:
+    /// no gradient flows back through it (it is there to carry the state on).
+    pub c: Tensor,
+}
+
+/// An LSTM (PyTorch's gate order i, f, g, o; one summed bias) over a whole sequence:
+/// `x [B, T, I]`, `w_ih [4H, I]`, `w_hh [4H, H]`, `bias [4H]`, initial state `h0`, `c0`
+/// (`[B, H]`), and an optional `keep [B, T]`: after step `t` the state carried on is
+/// `keep[b, t] * (h_t, c_t)` (0 resets it, e.g. at the end of an episode). Gradients flow
+/// from `h` to `x` and the weights; the initial state, `keep` and the returned `c` are
+/// constants on both backends.
+#[allow(clippy::too_many_arguments)]
+pub fn lstm(
+    x: &Tensor,
+    w_ih: &Tensor,
+    w_hh: &Tensor,
+    bias: &Tensor,
+    h0: &Tensor,
+    c0: &Tensor,
+    keep: Option<&Tensor>,
+    backend: Backend,
+) -> Result<LstmOutput> {
+    let (b, t, i) = x.dims3()?;
+    let (g4, h) = w_hh.dims2()?;
+    if g4 != 4 * h || w_ih.dims() != [4 * h, i] || bias.dims() != [4 * h] {
+        bail!(
+            "lstm: x {:?}, w_ih {:?}, w_hh {:?}, bias {:?} do not fit",
+            x.dims(),
+            w_ih.dims(),
+            w_hh.dims(),
+            bias.dims()
+        )
+    }
+    if h0.dims() != [b, h] || c0.dims() != [b, h] || keep.is_some_and(|k| k.dims() != [b, t]) {
+        bail!("lstm: initial state must be [{b}, {h}] and keep [{b}, {t}]")
+    }
+    let all = [x, w_ih, w_hh, bias, h0, c0];
+    if backend.is_candle() || all.iter().any(|t| !fast_ok(t)) || keep.is_some_and(|k| !fast_ok(k)) {
+        return lstm_candle(x, w_ih, w_hh, bias, h0, c0, keep);
+    }
+    let gx = x.reshape((b * t, i))?.matmul(&w_ih.t()?)?.reshape((b, t, 4 * h))?;
+    let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+    let op = lstm::LstmSeq::new(values(h0)?, values(c0)?, keep.map(values).transpose()?);
+    let cells = op.cells();
+    let hs = gx.apply_op3(&w_hh.contiguous()?, &bias.contiguous()?, op)?;
+    let c = lstm::cells(&cells).ok_or_else(|| candle_core::Error::Msg("wm-nn lstm: no cell states".into()))?;
+    Ok(LstmOutput {
+        h: hs,
+        c: Tensor::from_vec(c, (b, t, h), x.device())?,
+    })
+}
+
+fn lstm_candle(
+    x: &Tensor,
+    w_ih: &Tensor,
+    w_hh: &Tensor,
+    bias: &Tensor,
+    h0: &Tensor,
+    c0: &Tensor,
+    keep: Option<&Tensor>,
+) -> Result<LstmOutput> {
+    let t = x.dim(1)?;
+    let (mut h, mut c) = (h0.detach(), c0.detach());
+    let (w_ih_t, w_hh_t) = (w_ih.t()?, w_hh.t()?);
+    let (mut hs, mut cs) = (Vec::with_capacity(t), Vec::with_capacity(t));
+    for s in 0..t {
+        let xs = x.narrow(1, s, 1)?.squeeze(1)?;
+        let gates = (xs.matmul(&w_ih_t)? + h.matmul(&w_hh_t)?)?.broadcast_add(bias)?;
+        let g = gates.chunk(4, 1)?;
+        let sig = candle_nn::ops::sigmoid;
+        let (i, f, gg, o) = (sig(&g[0])?, sig(&g[1])?, g[2].tanh()?, sig(&g[3])?);
+        let c2 = ((f * &c)? + (i * gg)?)?;
+        let h2 = (o * c2.tanh()?)?;
+        hs.push(h2.clone());
+        cs.push(c2.detach());
+        (h, c) = match keep {
+            Some(k) => {
+                let ks = k.narrow(1, s, 1)?.detach();
+                (h2.broadcast_mul(&ks)?, c2.broadcast_mul(&ks)?)
+            }
+            None => (h2, c2),
+        };
+    }
+    Ok(LstmOutput {
+        h: Tensor::stack(&hs, 1)?,
+        c: Tensor::stack(&cs, 1)?,
+    })
+}
+
+/// One AdamW step with global gradient-norm clipping over `params` (variables' tensors,
+/// updated in place) from `grads`: computes the global norm, refuses a non-finite one
+/// (nothing is changed), scales the gradients by `clip / norm` when the norm exceeds `clip`,
+/// and applies [`adamw_update`] as update number `step` (1-based). Returns the norm before
+/// clipping.
+#[allow(clippy::too_many_arguments)]
+pub fn adamw_step(
+    params: &[&Tensor],
+    grads: &[Option<&Tensor>],
+    m: &mut [Tensor],
+    v: &mut [Tensor],
+    step: u64,
+    clip: Option<f64>,
+    cfg: &AdamWConfig,
+    backend: Backend,
+) -> Result<f64> {
+    let norm = grad_norm(grads, backend)?;
+    if !norm.is_finite() {
+        bail!("gradient norm is {norm}; the update was skipped")
+    }
+    let scale = match clip {
+        Some(c) if norm > c => c / norm,
+        _ => 1.0,
+    };
+    adamw_update(params, grads, m, v, step, scale, cfg, backend)?;
+    Ok(norm)
+}

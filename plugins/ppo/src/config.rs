@@ -1,0 +1,183 @@
+//! Every hyperparameter of both learners, in one place (TOML section `[policy]`).
+//!
+//! The defaults are the paper's public code (see `shared/GUIDE.md` section 1): 10 epochs of
+//! 12 minibatches, clip 0.1, GAE lambda 0.95, gamma 0.99, learning rate 1e-4, Adam eps 1e-5,
+//! gradient-norm clip 10, no entropy bonus, normalised advantages. `ppo-latent` and
+//! `ppo-pixels` share them; only the network differs.
+
+use serde::{Deserialize, Serialize};
+use wm_core::{Error, Result};
+
+/// Hidden-layer activation of the fully connected layers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// `max(0, x)` (the paper's actor-critic).
+    Relu,
+    /// `tanh(x)` (CleanRL's continuous-control default).
+    Tanh,
+}
+
+/// The PPO configuration. Every field has a default; see the module docs for where they come from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Adam learning rate. Default 1e-4.
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly to 0 over this many updates (calls of `learn`);
+    /// 0 keeps it constant. Default 0.
+    pub anneal_updates: u64,
+    /// Adam epsilon. Default 1e-5.
+    pub adam_eps: f64,
+    /// Discount. Default 0.99 (the paper's text says 0.95, its code 0.99).
+    pub gamma: f64,
+    /// GAE lambda. Default 0.95.
+    pub gae_lambda: f64,
+    /// Passes over each rollout. Default 10.
+    pub update_epochs: usize,
+    /// Minibatches per pass. Default 12.
+    pub num_minibatches: usize,
+    /// Surrogate clipping range. Default 0.1.
+    pub clip_coef: f64,
+    /// Clip the value loss around the old values with the same range. Default true.
+    pub clip_vloss: bool,
+    /// Entropy bonus coefficient. Default 0.
+    pub ent_coef: f64,
+    /// Value loss coefficient. Default 0.5.
+    pub vf_coef: f64,
+    /// Global gradient-norm clip. Default 10 (the paper's text says 100, its code 10).
+    pub max_grad_norm: f64,
+    /// Normalise advantages per minibatch. Default true.
+    pub norm_adv: bool,
+    /// Stop the epochs of an update early once the approximate KL exceeds this. Default none.
+    pub target_kl: Option<f64>,
+    /// Scale rewards by a running standard deviation of the discounted return (gymnasium's
+    /// `NormalizeReward`). Default false.
+    pub normalize_rewards: bool,
+    /// Initial log standard deviation of the Gaussian head. Default 0.
+    pub init_log_std: f64,
+    /// Widths of the fully connected hidden layers: the actor's and the critic's trunks for
+    /// `ppo-latent` (default `[64]`: the paper's `Linear(64,64)`), the shared layers after the
+    /// convolutions for `ppo-pixels` (default `[512]`).
+    pub hidden: Vec<usize>,
+    /// Activation of the fully connected hidden layers. Default `relu`.
+    pub activation: Activation,
+    /// `ppo-pixels`: output channels of each convolution. Default `[32, 64, 64]` (Nature CNN).
+    pub conv_channels: Vec<usize>,
+    /// `ppo-pixels`: kernel size of each convolution. Default `[8, 4, 3]`.
+    pub conv_kernels: Vec<usize>,
+    /// `ppo-pixels`: stride of each convolution. Default `[4, 2, 1]`.
+    pub conv_strides: Vec<usize>,
+    /// Convolution kernels: `fast` (wm-nn's im2col + GEMM ops, default) or `candle` (plain
+    /// candle ops, the reference).
+    pub kernels: wm_nn::Backend,
+}
+
+impl PpoConfig {
+    /// The defaults of `ppo-latent`.
+    pub fn latent() -> Self {
+        PpoConfig {
+            learning_rate: 1e-4,
+            anneal_updates: 0,
+            adam_eps: 1e-5,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            update_epochs: 10,
+            num_minibatches: 12,
+            clip_coef: 0.1,
+            clip_vloss: true,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 10.0,
+            norm_adv: true,
+            target_kl: None,
+            normalize_rewards: false,
+            init_log_std: 0.0,
+            hidden: vec![64],
+            activation: Activation::Relu,
+            conv_channels: vec![32, 64, 64],
+            conv_kernels: vec![8, 4, 3],
+            conv_strides: vec![4, 2, 1],
+            kernels: wm_nn::Backend::Fast,
+        }
+    }
+
+    /// The defaults of `ppo-pixels`: the same PPO, a 512-wide layer after the convolutions.
+    pub fn pixels() -> Self {
+        PpoConfig {
+            hidden: vec![512],
+            ..Self::latent()
+        }
+    }
+
+    /// Checks every value, naming the key of the first bad one.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("learning_rate", self.learning_rate),
+            ("adam_eps", self.adam_eps),
+            ("clip_coef", self.clip_coef),
+            ("max_grad_norm", self.max_grad_norm),
+        ];
+        for (k, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::config(k, format!("must be a finite number > 0, got {v}")));
+            }
+        }
+        for (k, v) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(Error::config(k, format!("must be in [0, 1], got {v}")));
+            }
+        }
+        for (k, v) in [("ent_coef", self.ent_coef), ("vf_coef", self.vf_coef)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::config(k, format!("must be a finite number >= 0, got {v}")));
+            }
+        }
+        if !self.init_log_std.is_finite() {
+            return Err(Error::config("init_log_std", "must be finite"));
+        }
+        if self.update_epochs == 0 || self.num_minibatches == 0 {
+            return Err(Error::config(
+                if self.update_epochs == 0 {
+                    "update_epochs"
+                } else {
+                    "num_minibatches"
+                },
+                "must be at least 1",
+            ));
+        }
+        if let Some(kl) = self.target_kl
+            && !(kl.is_finite() && kl > 0.0)
+        {
+            return Err(Error::config("target_kl", format!("must be > 0, got {kl}")));
+        }
+        if self.hidden.contains(&0) {
+            return Err(Error::config("hidden", "layer widths must be at least 1"));
+        }
+        let n = self.conv_channels.len();
+        if self.conv_kernels.len() != n || self.conv_strides.len() != n || n == 0 {
+            return Err(Error::config(
+                "conv_channels",
+                format!(
+                    "conv_channels, conv_kernels and conv_strides must be non-empty and of one length, got {}, {} and {}",
+                    n,
+                    self.conv_kernels.len(),
+                    self.conv_strides.len()
+                ),
+            ));
+        }
+        if self.conv_channels.contains(&0) || self.conv_kernels.contains(&0) || self.conv_strides.contains(&0) {
+            return Err(Error::config(
+                "conv_channels",
+                "channels, kernels and strides must be at least 1",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self::latent()
+    }
+}

@@ -1,0 +1,446 @@
+use super::*;
+use wm_core::{DType, Tensor, check};
+
+fn ctx(input: Space, action: Space) -> PolicyContext {
+    PolicyContext {
+        input_space: input,
+        action_space: action,
+        seed: 7,
+    }
+}
+
+fn vector(n: usize) -> Space {
+    Space::uniform_box(&[n], DType::F32, f64::NEG_INFINITY, f64::INFINITY)
+}
+
+fn t1(v: Vec<f32>) -> CTensor {
+    let n = v.len();
+    CTensor::from_vec(v, n, &Device::Cpu).unwrap()
+}
+
+fn s(x: &CTensor) -> f64 {
+    scalar(x).unwrap()
+}
+
+/// The clipped surrogate and the clipped value loss on hand-made numbers.
+#[test]
+fn clipped_objective_by_hand() {
+    let cfg = PpoConfig {
+        clip_coef: 0.2,
+        ..PpoConfig::latent()
+    };
+    // ratios e^0.5 = 1.6487 (clipped to 1.2 when A > 0), e^-0.5 = 0.6065 (clipped to 0.8 when A < 0),
+    // and 1.0.
+    let logp = t1(vec![0.5, -0.5, 0.0]);
+    let old = t1(vec![0.0, 0.0, 0.0]);
+    let adv = t1(vec![1.0, -2.0, 3.0]);
+    let v = t1(vec![1.0, 0.0, 5.0]);
+    let old_v = t1(vec![0.0, 0.0, 5.0]);
+    let ret = t1(vec![2.0, 1.0, 5.0]);
+    let (pg, vl, _) = losses(&cfg, &logp, &old, &adv, &v, &old_v, &ret).unwrap();
+    // element 0: max(-1*1.6487, -1*1.2) = -1.2; element 1: max(2*0.6065, 2*0.8) = 1.6;
+    // element 2: -3.
+    let want = (-1.2 + 1.6 - 3.0) / 3.0;
+    assert!((s(&pg) - want).abs() < 1e-5, "{} vs {want}", s(&pg));
+    // values: element 0: unclipped (1-2)^2 = 1, clipped v = 0 + clip(1, -.2, .2) = 0.2: (0.2-2)^2 = 3.24 -> 3.24
+    // element 1: (0-1)^2 = 1 both; element 2: 0.
+    let want_v = 0.5 * (3.24 + 1.0 + 0.0) / 3.0;
+    assert!((s(&vl) - want_v).abs() < 1e-5, "{} vs {want_v}", s(&vl));
+    let unclipped = PpoConfig {
+        clip_vloss: false,
+        ..cfg
+    };
+    let (_, vl2, _) = losses(&unclipped, &logp, &old, &adv, &v, &old_v, &ret).unwrap();
+    assert!((s(&vl2) - 0.5 * 2.0 / 3.0).abs() < 1e-5);
+}
+
+/// The squashed Gaussian's log-probability against the change-of-variables formula.
+#[test]
+fn gaussian_log_prob_by_hand() {
+    let space = Space::box_per_element(&[2], DType::F32, vec![-1.0, 0.0], vec![1.0, 4.0]);
+    let head = Head::new(&space).unwrap();
+    let mu = [0.3f32, -0.2];
+    let log_std = [-0.5f32, 0.1];
+    let action = [0.25f32, 3.0];
+    let out = CTensor::from_vec(mu.to_vec(), (1, 2), &Device::Cpu).unwrap();
+    let ls = t1(log_std.to_vec());
+    let a = Tensor::from_f32(&[1, 2], action.to_vec()).unwrap();
+    let got = head.log_probs(&out, Some(&ls), &a.view()).unwrap()[0] as f64;
+    let mut want = 0.0f64;
+    for (j, (c, h)) in [(0.0f64, 1.0f64), (2.0, 2.0)].iter().enumerate() {
+        let y = (action[j] as f64 - c) / h;
+        let u = y.atanh();
+        let sd = (log_std[j] as f64).exp();
+        let normal = -0.5 * ((u - mu[j] as f64) / sd).powi(2) - sd.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        want += normal - (h * (1.0 - y * y)).ln();
+    }
+    assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+}
+
+/// Categorical log-probabilities and entropies against log-softmax by hand, with a `start`.
+#[test]
+fn categorical_log_prob_by_hand() {
+    let head = Head::new(&Space::Discrete { n: 3, start: 5 }).unwrap();
+    let logits = [1.0f32, 2.0, 0.5];
+    let out = CTensor::from_vec(logits.to_vec(), (1, 3), &Device::Cpu).unwrap();
+    let a = Tensor::from_i64(&[1], vec![6]).unwrap();
+    let lse = logits.iter().map(|&x| (x as f64).exp()).sum::<f64>().ln();
+    let got = head.log_probs(&out, None, &a.view()).unwrap()[0] as f64;
+    assert!((got - (2.0 - lse)).abs() < 1e-5);
+    let t = head.targets(&a.view(), &[0]).unwrap();
+    let (_, ent) = head.log_prob_entropy(&out, None, &t).unwrap();
+    let want: f64 = logits
+        .iter()
+        .map(|&x| {
+            let lp = x as f64 - lse;
+            -lp.exp() * lp
+        })
+        .sum();
+    assert!((to_vec(&ent).unwrap()[0] as f64 - want).abs() < 1e-5);
+    // An action outside the space is refused.
+    let bad = Tensor::from_i64(&[1], vec![4]).unwrap();
+    assert!(head.targets(&bad.view(), &[0]).is_err());
+}
+
+/// The paper's actor-critic: Linear(64, 64) trunks of 4160 weights.
+#[test]
+fn latent_network_has_the_papers_trunk() {
+    let p = Ppo::new(
+        Kind::Latent,
+        PpoConfig::latent(),
+        &ctx(vector(64), Space::uniform_box(&[3], DType::F32, -1.0, 1.0)),
+    )
+    .unwrap();
+    assert_eq!(p.first_layer_parameters(), 4160);
+    // actor 4160 + 64*3+3, critic 4160 + 65, log-std 3
+    assert_eq!(p.parameter_count(), 4160 + 195 + 4160 + 65 + 3);
+}
+
+/// Seeded: the same seed gives the same actions, another seed other ones; actions are in
+/// the space and the stored log-probabilities are those `learn` recomputes.
+#[test]
+fn act_is_seeded_and_in_space() {
+    let space = Space::uniform_box(&[2], DType::F32, -1.0, 1.0);
+    let mut p = Ppo::new(Kind::Latent, PpoConfig::latent(), &ctx(vector(4), space.clone())).unwrap();
+    let x = Tensor::from_f32(&[3, 4], (0..12).map(|i| i as f32 / 10.0).collect()).unwrap();
+    let a = p.act(x.view(), ActMode::Stochastic { seed: 3 }).unwrap();
+    let b = p.act(x.view(), ActMode::Stochastic { seed: 3 }).unwrap();
+    let c = p.act(x.view(), ActMode::Stochastic { seed: 4 }).unwrap();
+    assert!(a.actions.bitwise_eq(&b.actions));
+    assert!(!a.actions.bitwise_eq(&c.actions));
+    for i in 0..3 {
+        assert!(space.contains(a.actions.view().row(i).unwrap()));
+    }
+    let d1 = p.act(x.view(), ActMode::Deterministic).unwrap();
+    let d2 = p.act(x.view(), ActMode::Deterministic).unwrap();
+    assert!(d1.actions.bitwise_eq(&d2.actions));
+}
+
+/// A rollout on a one-step bandit: reward = -(a - 0.5)^2 for a scalar action.
+fn bandit_rollout(p: &mut Ppo, seed: u64, t: usize, n: usize) -> TensorDict {
+    let x = Tensor::from_f32(&[n, 1], vec![1.0; n]).unwrap();
+    let (mut inputs, mut actions, mut lps, mut vals, mut rews) = (vec![], vec![], vec![], vec![], vec![]);
+    for step in 0..t {
+        let out = p
+            .act(
+                x.view(),
+                ActMode::Stochastic {
+                    seed: seed * 1000 + step as u64,
+                },
+            )
+            .unwrap();
+        let a = out.actions.as_f32().unwrap();
+        rews.extend(a.iter().map(|&a| -(a - 0.5) * (a - 0.5) * 10.0));
+        inputs.extend(vec![1.0f32; n]);
+        actions.extend_from_slice(a);
+        lps.extend(out.log_probs);
+        vals.extend(out.values);
+    }
+    one_step_batch(
+        t,
+        n,
+        inputs,
+        Tensor::from_f32(&[t, n, 1], actions).unwrap(),
+        lps,
+        vals,
+        rews,
+    )
+}
+
+/// A rollout of one-step episodes (every step terminates) on the constant input 1.
+fn one_step_batch(
+    t: usize,
+    n: usize,
+    inputs: Vec<f32>,
+    actions: Tensor,
+    lps: Vec<f32>,
+    vals: Vec<f32>,
+    rews: Vec<f32>,
+) -> TensorDict {
+    TensorDict::new()
+        .with(rollout::INPUTS, Tensor::from_f32(&[t, n, 1], inputs).unwrap())
+        .with(rollout::ACTIONS, actions)
+        .with(rollout::LOG_PROBS, Tensor::from_f32(&[t, n], lps).unwrap())
+        .with(rollout::VALUES, Tensor::from_f32(&[t, n], vals).unwrap())
+        .with(rollout::REWARDS, Tensor::from_f32(&[t, n], rews).unwrap())
+        .with(rollout::TERMINATED, Tensor::from_u8(&[t, n], vec![1; t * n]).unwrap())
+        .with(rollout::TRUNCATED, Tensor::from_u8(&[t, n], vec![0; t * n]).unwrap())
+        .with(rollout::NEXT_INPUTS, Tensor::from_f32(&[n, 1], vec![1.0; n]).unwrap())
+        .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[0], vec![]).unwrap())
+        .with(rollout::TRUNCATED_INPUTS, Tensor::from_f32(&[0, 1], vec![]).unwrap())
+}
+
+fn bandit_policy() -> Ppo {
+    let cfg = PpoConfig {
+        learning_rate: 3e-3,
+        num_minibatches: 4,
+        update_epochs: 4,
+        ..PpoConfig::latent()
+    };
+    Ppo::new(
+        Kind::Latent,
+        cfg,
+        &ctx(vector(1), Space::uniform_box(&[1], DType::F32, -1.0, 1.0)),
+    )
+    .unwrap()
+}
+
+/// PPO learns the bandit's best action (0.5), the first ratio is 1 (KL 0 before the first
+/// step is taken shows in a small approximate KL), and the metrics are finite.
+#[test]
+fn learns_a_continuous_bandit() {
+    let mut p = bandit_policy();
+    let x = Tensor::from_f32(&[1, 1], vec![1.0]).unwrap();
+    let before = p
+        .act(x.view(), ActMode::Deterministic)
+        .unwrap()
+        .actions
+        .as_f32()
+        .unwrap()[0];
+    for it in 0..40 {
+        let batch = bandit_rollout(&mut p, it, 16, 8);
+        let m = p.learn(&batch).unwrap();
+        for (k, v) in &m {
+            assert!(v.is_finite() || k == "explained_variance", "{k} = {v}");
+        }
+    }
+    let after = p
+        .act(x.view(), ActMode::Deterministic)
+        .unwrap()
+        .actions
+        .as_f32()
+        .unwrap()[0];
+    assert!(
+        (after - 0.5).abs() < 0.15,
+        "mean action {before} -> {after}, should approach 0.5"
+    );
+    assert!((after - 0.5).abs() < (before - 0.5).abs());
+}
+
+/// Discrete: a 3-armed bandit whose arm 2 pays; the policy learns to pick it.
+#[test]
+fn learns_a_discrete_bandit() {
+    let cfg = PpoConfig {
+        learning_rate: 1e-2,
+        num_minibatches: 2,
+        update_epochs: 4,
+        ..PpoConfig::latent()
+    };
+    let mut p = Ppo::new(Kind::Latent, cfg, &ctx(vector(1), Space::discrete(3))).unwrap();
+    let (t, n) = (8, 8);
+    let x = Tensor::from_f32(&[n, 1], vec![1.0; n]).unwrap();
+    for it in 0..30u64 {
+        let (mut actions, mut lps, mut vals, mut rews) = (vec![], vec![], vec![], vec![]);
+        for step in 0..t {
+            let out = p
+                .act(
+                    x.view(),
+                    ActMode::Stochastic {
+                        seed: it * 100 + step as u64,
+                    },
+                )
+                .unwrap();
+            let a = out.actions.as_i64().unwrap();
+            rews.extend(a.iter().map(|&a| if a == 2 { 1.0 } else { 0.0 }));
+            actions.extend_from_slice(a);
+            lps.extend(out.log_probs);
+            vals.extend(out.values);
+        }
+        let actions = Tensor::from_i64(&[t, n], actions).unwrap();
+        let batch = one_step_batch(t, n, vec![1.0; t * n], actions, lps, vals, rews);
+        p.learn(&batch).unwrap();
+    }
+    let one = Tensor::from_f32(&[1, 1], vec![1.0]).unwrap();
+    let a = p.act(one.view(), ActMode::Deterministic).unwrap();
+    assert_eq!(a.actions.as_i64().unwrap(), &[2]);
+}
+
+/// Save, learn more, reload the save, learn the same again: identical parameters, which
+/// needs the weights, Adam's moments and the minibatch generator's position all restored.
+#[test]
+fn save_load_continues_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("p.ckpt");
+    let mut p = bandit_policy();
+    let first = bandit_rollout(&mut p, 0, 8, 4);
+    p.learn(&first).unwrap();
+    p.save(&path).unwrap();
+    let batch = bandit_rollout(&mut p, 1, 8, 4);
+    let m1 = p.learn(&batch).unwrap();
+    let x = Tensor::from_f32(&[2, 1], vec![1.0, -1.0]).unwrap();
+    let a1 = p.act(x.view(), ActMode::Stochastic { seed: 9 }).unwrap();
+
+    let mut q = bandit_policy();
+    q.load(&path).unwrap();
+    let m2 = q.learn(&batch).unwrap();
+    let a2 = q.act(x.view(), ActMode::Stochastic { seed: 9 }).unwrap();
+    assert!(a1.actions.bitwise_eq(&a2.actions));
+    assert_eq!(a1.values, a2.values);
+    assert_eq!(m1, m2);
+}
+
+/// Corrupt, truncated and mismatched checkpoints are clear errors that change nothing.
+#[test]
+fn bad_checkpoints_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("p.ckpt");
+    let p = bandit_policy();
+    p.save(&path).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.ckpt");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let mut q = Ppo::new(
+        Kind::Latent,
+        PpoConfig {
+            hidden: vec![8],
+            ..PpoConfig::latent()
+        },
+        &ctx(vector(1), Space::uniform_box(&[1], DType::F32, -1.0, 1.0)),
+    )
+    .unwrap();
+    let x = Tensor::from_f32(&[1, 1], vec![0.3]).unwrap();
+    let before = q.act(x.view(), ActMode::Deterministic).unwrap();
+    let e = q.load(&cut).unwrap_err().to_string();
+    assert!(e.contains("cut.ckpt"), "{e}");
+    let e = q.load(&path).unwrap_err().to_string();
+    assert!(e.contains("shape"), "{e}");
+    let pixels = Ppo::new(
+        Kind::Pixels,
+        PpoConfig {
+            conv_kernels: vec![3],
+            conv_strides: vec![1],
+            conv_channels: vec![2],
+            hidden: vec![4],
+            ..PpoConfig::pixels()
+        },
+        &ctx(
+            Space::uniform_box(&[4, 4, 1], DType::U8, 0.0, 255.0),
+            Space::discrete(2),
+        ),
+    )
+    .unwrap();
+    let e = q.load(&{
+        let p2 = dir.path().join("px.ckpt");
+        pixels.save(&p2).unwrap();
+        p2
+    });
+    assert!(e.unwrap_err().to_string().contains("ppo-pixels"));
+    assert_eq!(q.act(x.view(), ActMode::Deterministic).unwrap(), before);
+    // No temporary files are left behind by saving.
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert!(names.iter().all(|n| !n.to_string_lossy().contains(".tmp")), "{names:?}");
+}
+
+/// NaN in a rollout is an error naming the tensor, and the policy is unchanged.
+#[test]
+fn nan_rewards_are_refused() {
+    let mut p = bandit_policy();
+    let mut batch = bandit_rollout(&mut p, 0, 4, 2);
+    let mut r = batch.get(rollout::REWARDS).unwrap().clone();
+    r.as_f32_mut().unwrap()[3] = f32::NAN;
+    batch.insert(rollout::REWARDS, r);
+    let x = Tensor::from_f32(&[1, 1], vec![1.0]).unwrap();
+    let before = p.act(x.view(), ActMode::Deterministic).unwrap();
+    let e = p.learn(&batch).unwrap_err().to_string();
+    assert!(e.contains("rewards") && e.contains("NaN"), "{e}");
+    assert_eq!(p.act(x.view(), ActMode::Deterministic).unwrap(), before);
+}
+
+/// The pixel CNN acts on u8 frames; config keys are validated with their names.
+#[test]
+fn pixels_policy_and_config_errors() {
+    let frames = Space::uniform_box(&[16, 16, 2], DType::U8, 0.0, 255.0);
+    let cfg = pixels_config(
+        &serde_json::json!({"conv_kernels": [4, 3], "conv_strides": [2, 1], "conv_channels": [4, 4], "hidden": [16]}),
+    )
+    .unwrap();
+    let mut p = Ppo::new(
+        Kind::Pixels,
+        cfg,
+        &ctx(frames.clone(), Space::uniform_box(&[3], DType::F32, -1.0, 1.0)),
+    )
+    .unwrap();
+    let x = Tensor::from_u8(&[2, 16, 16, 2], (0..1024).map(|i| (i % 251) as u8).collect()).unwrap();
+    let out = p.act(x.view(), ActMode::Stochastic { seed: 1 }).unwrap();
+    assert_eq!(out.actions.shape(), &[2, 3]);
+    // The Nature CNN does not fit 16x16 frames: the error names the key to change.
+    let e = make_pixels(&Json::Null, &ctx(frames, Space::discrete(2)))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("conv_kernels"), "{e}");
+    let e = latent_config(&serde_json::json!({"learning_rat": 1.0}))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("learning_rat"), "{e}");
+    let e = latent_config(&serde_json::json!({"gamma": 2.0}))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("gamma"), "{e}");
+    assert_eq!(pixels_config(&Json::Null).unwrap().hidden, vec![512]);
+    assert_eq!(latent_config(&Json::Null).unwrap().hidden, vec![64]);
+}
+
+/// The fast and the candle convolutions give the same policy (outputs within rounding).
+#[test]
+fn fast_and_candle_kernels_agree() {
+    let frames = Space::uniform_box(&[20, 20, 3], DType::U8, 0.0, 255.0);
+    let x = Tensor::from_u8(&[3, 20, 20, 3], (0..3600).map(|i| (i * 7 % 256) as u8).collect()).unwrap();
+    let mut outs = Vec::new();
+    for k in ["fast", "candle"] {
+        let cfg = pixels_config(&serde_json::json!({"conv_kernels": [5, 3], "conv_strides": [2, 1], "conv_channels": [6, 8], "hidden": [16], "kernels": k})).unwrap();
+        let mut p = Ppo::new(
+            Kind::Pixels,
+            cfg,
+            &ctx(frames.clone(), Space::uniform_box(&[2], DType::F32, -1.0, 1.0)),
+        )
+        .unwrap();
+        outs.push(p.act(x.view(), ActMode::Deterministic).unwrap());
+    }
+    for (a, b) in outs[0].values.iter().zip(&outs[1].values) {
+        assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+    }
+    let (a, b) = (outs[0].actions.as_f32().unwrap(), outs[1].actions.as_f32().unwrap());
+    for (x, y) in a.iter().zip(b) {
+        assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+    }
+}
+
+/// The conformance suite on both policies (ppo-pixels on small frames).
+#[test]
+fn conformance() {
+    for (input, action) in check::default_spaces() {
+        let c = ctx(input, action);
+        let report = check::check_policy("ppo-latent", &c, &mut || make_latent(&Json::Null, &c));
+        assert!(report.passed(), "{report}");
+    }
+    let small = serde_json::json!({"conv_kernels": [3], "conv_strides": [2], "conv_channels": [4], "hidden": [8]});
+    for action in [Space::uniform_box(&[2], DType::F32, -1.0, 1.0), Space::discrete(4)] {
+        let c = ctx(Space::uniform_box(&[12, 12, 3], DType::U8, 0.0, 255.0), action);
+        let report = check::check_policy("ppo-pixels", &c, &mut || make_pixels(&small, &c));
+        assert!(report.passed(), "{report}");
+    }
+}

@@ -1,0 +1,255 @@
+//! The PPO learners end to end through the `wmrun` binary: learning tests that can fail
+//! (a stated return on the built-in `reach` env within a fixed budget), exact resume after a
+//! SIGKILL, evaluation, and imagination running with a world model.
+
+mod common;
+
+use common::{run_ok, wmrun};
+use std::path::Path;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+fn args(list: &[&str], out_dir: &Path, name: &str) -> Vec<String> {
+    let mut v: Vec<String> = list.iter().map(|s| s.to_string()).collect();
+    for s in [
+        format!("run.out_dir={:?}", out_dir.to_str().unwrap()),
+        format!("run.name={name:?}"),
+    ] {
+        v.push("--set".into());
+        v.push(s);
+    }
+    v
+}
+
+fn metrics(dir: &Path) -> Vec<serde_json::Map<String, serde_json::Value>> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut m: serde_json::Map<String, serde_json::Value> = serde_json::from_str(l).unwrap();
+            m.retain(|k, _| !k.starts_with("time/") && k != "wall_time_s" && k != "steps_per_sec");
+            m
+        })
+        .collect()
+}
+
+fn last_return(dir: &Path) -> f64 {
+    metrics(dir).last().unwrap()["return_mean"].as_f64().unwrap()
+}
+
+const FAST: &[&str] = &[
+    "--set",
+    "run.progress=false",
+    "--set",
+    "policy.learning_rate=0.001",
+    "--set",
+    "policy.num_minibatches=4",
+    "--set",
+    "policy.update_epochs=4",
+];
+
+/// ppo-latent on reach's vector observations: a random policy scores about 0.2; reach's
+/// reward threshold is 1.5. 40,960 steps take seconds.
+#[test]
+fn ppo_latent_learns_reach() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = args(
+        &[
+            "--env",
+            "reach",
+            "--policy",
+            "ppo-latent",
+            "--set",
+            "run.total_steps=40960",
+        ],
+        dir.path(),
+        "l",
+    );
+    a.extend(FAST.iter().map(|s| s.to_string()));
+    run_ok(&a);
+    let r = last_return(&dir.path().join("l"));
+    assert!(
+        r >= 1.5,
+        "ppo-latent reached a mean return of {r}, expected at least 1.5"
+    );
+    // Evaluation with the deterministic policy on fresh seeds does as well.
+    let out = run_ok(&[
+        "eval".into(),
+        dir.path().join("l").display().to_string(),
+        "--episodes".into(),
+        "20".into(),
+    ]);
+    let mean: f64 = out
+        .split("return ")
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no mean return in: {out}"));
+    assert!(mean >= 1.5, "eval mean {mean}: {out}");
+}
+
+/// ppo-pixels (a small CNN) on reach's 16x16 pixel observations.
+#[test]
+fn ppo_pixels_learns_reach_from_pixels() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = args(
+        &[
+            "--env",
+            "reach",
+            "--policy",
+            "ppo-pixels",
+            "--set",
+            "env.observation=pixels",
+            "--set",
+            "env.pixel_size=16",
+            "--set",
+            "policy.conv_kernels=[4, 3]",
+            "--set",
+            "policy.conv_strides=[2, 1]",
+            "--set",
+            "policy.conv_channels=[8, 16]",
+            "--set",
+            "policy.hidden=[64]",
+            "--set",
+            "run.total_steps=25600",
+        ],
+        dir.path(),
+        "p",
+    );
+    a.extend(FAST.iter().map(|s| s.to_string()));
+    run_ok(&a);
+    let r = last_return(&dir.path().join("p"));
+    assert!(
+        r >= 0.8,
+        "ppo-pixels reached a mean return of {r}, expected at least 0.8 (random: about 0.2)"
+    );
+}
+
+/// The whole loop with a world model (features, world-model updates, imagination) killed
+/// with SIGKILL after its first checkpoint and resumed gives exactly the metrics of an
+/// uninterrupted run, and nothing checkpointed is lost.
+#[test]
+fn resume_after_sigkill_gives_the_same_curve() {
+    let dir = tempfile::tempdir().unwrap();
+    let common: Vec<&str> = vec![
+        "--env",
+        "reach",
+        "--policy",
+        "ppo-latent",
+        "--world-model",
+        "linear",
+        "--set",
+        "run.imagination=true",
+        "--set",
+        "run.world_model_every=2",
+        "--set",
+        "run.world_model_seq_len=8",
+        "--set",
+        "run.num_envs=3",
+        "--set",
+        "run.env_threads=2",
+        "--set",
+        "run.rollout_steps=64",
+        "--set",
+        "run.checkpoint_every=3",
+        "--set",
+        "run.total_steps=7680",
+        "--set",
+        "policy.normalize_rewards=true",
+    ];
+    let mut a = args(&common, dir.path(), "whole");
+    a.extend(FAST.iter().map(|s| s.to_string()));
+    run_ok(&a);
+    let whole = metrics(&dir.path().join("whole"));
+    assert_eq!(whole.len(), 40);
+
+    // The same run, killed once its first checkpoint is complete (and it may have gone on).
+    let mut b = args(&common, dir.path(), "killed");
+    b.extend(FAST.iter().map(|s| s.to_string()));
+    let mut child = wmrun()
+        .args(&b)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let run = dir.path().join("killed");
+    let t0 = Instant::now();
+    while !run.join("checkpoints/latest").exists() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no checkpoint appeared");
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let _ = child.kill();
+    child.wait().unwrap();
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    assert!(
+        run.join("checkpoints")
+            .join(latest.trim())
+            .join("trainer.json")
+            .exists()
+    );
+    assert_ne!(
+        latest, "iter-00000040",
+        "the run finished before it was killed: nothing was tested"
+    );
+
+    run_ok(&[
+        "train".into(),
+        "--resume".into(),
+        run.display().to_string(),
+        "--set".into(),
+        "run.progress=false".into(),
+    ]);
+    let resumed = metrics(&run);
+    assert_eq!(resumed.len(), whole.len());
+    for (i, (x, y)) in whole.iter().zip(&resumed).enumerate() {
+        assert_eq!(x, y, "iteration {} differs after resume", i + 1);
+    }
+
+    // Resuming a finished run with a larger budget trains on; a broken trainer.json is a clear error.
+    run_ok(&[
+        "train".into(),
+        "--resume".into(),
+        run.display().to_string(),
+        "--set".into(),
+        "run.total_steps=8256".into(),
+        "--set".into(),
+        "run.progress=false".into(),
+    ]);
+    assert_eq!(metrics(&run).len(), 43);
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    let tj = run.join("checkpoints").join(latest.trim()).join("trainer.json");
+    std::fs::write(&tj, b"{ not json").unwrap();
+    let out = wmrun()
+        .args(["train", "--resume", run.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("trainer.json") && err.contains("corrupt"), "{err}");
+    assert_eq!(metrics(&run).len(), 43, "nothing already written is lost");
+}
+
+/// ppo-latent on frames without a world model is a clear error saying what to add.
+#[test]
+fn ppo_latent_on_frames_needs_a_world_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = args(
+        &[
+            "--env",
+            "reach",
+            "--policy",
+            "ppo-latent",
+            "--set",
+            "env.observation=pixels",
+        ],
+        dir.path(),
+        "x",
+    );
+    let out = wmrun().args(&a).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--world-model vae-mdnrnn"), "{err}");
+}
