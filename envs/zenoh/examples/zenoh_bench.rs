@@ -2,7 +2,7 @@
 //! for 1, 2 and 4 simulators. `benches/zenoh.sh` runs it in release mode:
 //!
 //! ```sh
-//! cargo run --release -p wm-env-zenoh --example bench -- --sims 1,2,4 --steps 20000
+//! cargo run --release -p wm-env-zenoh --example zenoh_bench -- --sims 1,2,4 --steps 20000
 //! ```
 //!
 //! Each simulator is a separate process (this program with `serve`), listening on its own
