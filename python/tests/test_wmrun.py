@@ -1,5 +1,8 @@
 """The `wmrun` Python module: native wmrun envs as gymnasium envs."""
 
+import os
+import warnings
+
 import gymnasium
 import numpy as np
 import pytest
@@ -82,9 +85,35 @@ def test_bad_actions_and_step_after_end_raise():
 
 
 def test_stable_baselines3_check_env():
-    sb3_env_checker = pytest.importorskip(
-        "stable_baselines3.common.env_checker",
-        reason="stable-baselines3 (which pulls in torch) is not in the test venv",
-    )
-    for env_id in FAST_IDS:
-        sb3_env_checker.check_env(gymnasium.make(env_id).unwrapped)
+    # The test command runs this in the torch venv (benches/requirements-torch.txt) with
+    # WMRUN_REQUIRE_SB3=1, where a missing stable-baselines3 is a failure, not a skip.
+    if os.environ.get("WMRUN_REQUIRE_SB3"):
+        import stable_baselines3.common.env_checker as sb3_env_checker
+    else:
+        sb3_env_checker = pytest.importorskip(
+            "stable_baselines3.common.env_checker",
+            reason="stable-baselines3 (which pulls in torch) is not in this venv",
+        )
+    # check_env reports what SB3 would not handle well as warnings. The ones expected:
+    # ReachPixels' 16x16 frames are below the 36x36 that SB3's default CnnPolicy needs (the
+    # env is a small test env; a custom features extractor handles it), and CarRacing's action
+    # space is gymnasium CarRacing's own (steer in [-1, 1], gas and brake in [0, 1]), which
+    # SB3 flags as not symmetric, as it does for CarRacing-v3.
+    expected = {
+        "wmrun/ReachPixels-v0": ["minimal resolution for an image is 36x36"],
+        "wmrun/CarRacing-v0": ["symmetric and normalized Box action space"],
+    }
+    unexpected = {}
+    for env_id in FAST_IDS + ["wmrun/CarRacing-v0"]:
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            sb3_env_checker.check_env(gymnasium.make(env_id).unwrapped, warn=True)
+        allowed = expected.get(env_id, [])
+        left = [
+            str(w.message)
+            for w in seen
+            if "stable_baselines3" in w.filename and not any(a in str(w.message) for a in allowed)
+        ]
+        if left:
+            unexpected[env_id] = left
+    assert not unexpected, unexpected

@@ -53,6 +53,9 @@ pub fn bench_env(
         steps_per_sec: steps as f64 / secs,
         steps,
     });
+    // Released before the vector envs are made: an env holding a resource (a zenoh
+    // simulator) would otherwise leave one fewer for them.
+    drop(env);
 
     let batch: Vec<Tensor> = (0..64)
         .map(|k| {

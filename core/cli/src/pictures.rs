@@ -23,9 +23,12 @@ impl Canvas {
         }
     }
 
-    /// Pastes a `[fh, fw, C]` u8 frame (C = 1 gray, 3 RGB, or more: the last three channels,
-    /// the newest of stacked frames) with its top-left corner at `(x, y)`, scaled by `scale`.
+    /// Pastes a `[fh, fw, C]` u8 frame with its top-left corner at `(x, y)`, scaled by
+    /// `scale`: C a multiple of 3 is RGB (stacked RGB frames: the last three channels, the
+    /// newest), any other C gray (stacked gray frames: the last channel, the newest).
+    /// Channels-first frames `[C, fh, fw]` (see [`channels_last`]) are drawn the same way.
     pub fn paste(&mut self, frame: &Tensor, x: usize, y: usize, scale: usize) -> Result<()> {
+        let frame = channels_last(frame)?;
         let (fh, fw, c) = match frame.shape() {
             [h, w, c] => (*h, *w, *c),
             s => return Err(Error::Shape(format!("frames must be [h, w, c], got {s:?}"))),
@@ -38,7 +41,7 @@ impl Canvas {
                     continue;
                 }
                 let s = ((fy / scale) * fw + fx / scale) * c;
-                let rgb = if c >= 3 {
+                let rgb = if c % 3 == 0 {
                     [src[s + c - 3], src[s + c - 2], src[s + c - 1]]
                 } else {
                     [src[s + c - 1]; 3]
@@ -72,9 +75,31 @@ impl Canvas {
     }
 }
 
+/// A frame as `[h, w, c]`: a frame whose first size is a plausible channel count (at most 16)
+/// and whose last is not (more than 16, e.g. highway-env's Grayscale `[4, 64, 64]`) is taken
+/// as channels-first and transposed; anything else is returned as it is.
+pub fn channels_last(frame: &Tensor) -> Result<Tensor> {
+    match *frame.shape() {
+        [c, h, w] if c <= 16 && w > 16 => {
+            let src = frame.as_u8().ok_or_else(|| Error::Shape("frames must be u8".into()))?;
+            let mut v = vec![0u8; src.len()];
+            for k in 0..c {
+                for y in 0..h {
+                    for x in 0..w {
+                        v[(y * w + x) * c + k] = src[(k * h + y) * w + x];
+                    }
+                }
+            }
+            Tensor::from_u8(&[h, w, c], v)
+        }
+        _ => Ok(frame.clone()),
+    }
+}
+
 /// Two rows of frames: `top[i]` above `bottom[i]`, with a 2-pixel gap, scaled by `scale`.
 pub fn two_rows(top: &[Tensor], bottom: &[Tensor], scale: usize) -> Result<Canvas> {
-    let (fh, fw) = match top.first().map(|t| t.shape()) {
+    let first = top.first().map(channels_last).transpose()?;
+    let (fh, fw) = match first.as_ref().map(|t| t.shape()) {
         Some([h, w, _]) => (*h * scale, *w * scale),
         _ => return Err(Error::Shape("no frames to draw".into())),
     };
@@ -87,4 +112,32 @@ pub fn two_rows(top: &[Tensor], bottom: &[Tensor], scale: usize) -> Result<Canva
         c.paste(f, 2 + i * (fw + 2), fh + 4, scale)?;
     }
     Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channels_first_frames_are_drawn_like_channels_last_ones() {
+        // Two gray channels of 2x20 pixels, channels first, with distinct values.
+        let chw: Vec<u8> = (0..2 * 2 * 20).map(|i| i as u8).collect();
+        let t = Tensor::from_u8(&[2, 2, 20], chw.clone()).unwrap();
+        let hwc = channels_last(&t).unwrap();
+        assert_eq!(hwc.shape(), [2, 20, 2]);
+        let v = hwc.as_u8().unwrap();
+        // Pixel (y 1, x 3), channel 1 is chw[(1 * 2 + 1) * 20 + 3].
+        assert_eq!(v[(20 + 3) * 2 + 1], chw[(2 + 1) * 20 + 3]);
+        let mut a = Canvas::new(24, 4, [0, 0, 0]);
+        let mut b = Canvas::new(24, 4, [0, 0, 0]);
+        a.paste(&t, 1, 1, 1).unwrap();
+        b.paste(&hwc, 1, 1, 1).unwrap();
+        assert_eq!(a.px, b.px);
+        // Two stacked gray frames: the newest (last) channel, gray.
+        let px = a.px[(a.w + 1 + 3) * 3..][..3].to_vec();
+        assert_eq!(px, vec![chw[2 * 20 + 3]; 3]);
+        // An RGB frame [h, w, 3] is left alone.
+        let rgb = Tensor::from_u8(&[20, 20, 3], vec![7; 1200]).unwrap();
+        assert!(channels_last(&rgb).unwrap().bitwise_eq(&rgb));
+    }
 }

@@ -34,13 +34,16 @@ pub use adam::{AdamWConfig, adamw_update, grad_norm};
 pub use par::threads;
 
 /// Keeps freed memory for reuse instead of handing it back to the kernel: sets glibc's
-/// `M_MMAP_THRESHOLD` to 32 MiB (its largest allowed value: smaller blocks come from the heap)
-/// and `M_TRIM_THRESHOLD` to 1 GiB, once per process (later calls do nothing; elsewhere than
-/// glibc it does nothing). Training allocates and frees the same
-/// large activation and gradient buffers every step; with glibc's defaults each of them is
-/// a fresh `mmap` whose pages are faulted in and zeroed again, which costs as much as the
-/// arithmetic on this kind of machine (see docs/RESULTS.md). The price: up to 1 GiB of freed
-/// memory stays with the process. The world model calls this when it uses the fast kernels.
+/// `M_MMAP_MAX` to 0 (no block gets its own `mmap`; all come from the heap, whatever their
+/// size: a thread's arena still falls back to `mmap` for a block larger than its 64 MiB heap),
+/// `M_MMAP_THRESHOLD` to 32 MiB (its largest allowed value, for that fallback) and
+/// `M_TRIM_THRESHOLD` to 1 GiB, once per process (later calls do nothing; elsewhere than glibc
+/// it does nothing). Training allocates and frees the same large activation and gradient
+/// buffers every step; with glibc's defaults each of them is a fresh `mmap` whose pages are
+/// faulted in and zeroed again, which costs as much as the arithmetic on this kind of machine
+/// (see docs/RESULTS.md: `ppo-pixels` learned 1.6x faster with it, with 10% more resident
+/// memory). The price: up to 1 GiB of freed memory stays with the process. The world model
+/// and the PPO CNN call this when they use the fast kernels.
 pub fn tune_allocator() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
@@ -51,9 +54,11 @@ pub fn tune_allocator() {
             }
             const M_TRIM_THRESHOLD: std::ffi::c_int = -1;
             const M_MMAP_THRESHOLD: std::ffi::c_int = -3;
-            // SAFETY: mallopt only changes two of glibc's malloc tunables; any value is valid
+            const M_MMAP_MAX: std::ffi::c_int = -4;
+            // SAFETY: mallopt only changes three of glibc's malloc tunables; any value is valid
             // (it returns 0 and changes nothing for one it refuses).
             unsafe {
+                mallopt(M_MMAP_MAX, 0);
                 mallopt(M_MMAP_THRESHOLD, 32 << 20);
                 mallopt(M_TRIM_THRESHOLD, 1 << 30);
             }

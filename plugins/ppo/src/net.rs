@@ -166,6 +166,9 @@ impl Cnn {
     /// A trunk for `[H, W, C]` inputs.
     pub fn new(p: &mut Params, rng: &mut ChaCha8Rng, input: [usize; 3], cfg: &PpoConfig) -> Result<Self> {
         let [mut h, mut w, mut c] = input;
+        if cfg.kernels == wm_nn::Backend::Fast {
+            wm_nn::tune_allocator();
+        }
         let mut convs = Vec::new();
         for (i, ((&co, &k), &s)) in cfg
             .conv_channels

@@ -95,6 +95,9 @@ pub struct VaeMdnRnn {
     action_space: Space,
     size: usize,
     channels: usize,
+    /// Observations are `[C, S, S]` (channels first, as highway-env's Grayscale) rather
+    /// than `[S, S, C]`.
+    channels_first: bool,
     action_width: usize,
     params: Params,
     vae: Vae,
@@ -127,15 +130,23 @@ fn to_core(t: &CTensor) -> Result<Tensor> {
 }
 
 impl VaeMdnRnn {
-    /// A model for `context`'s spaces: observations `u8 [S, S, C]`, actions a Box or Discrete.
+    /// A model for `context`'s spaces: observations `u8 [S, S, C]` (channels last) or
+    /// `u8 [C, S, S]` (channels first; chosen when the first two sizes differ and the last
+    /// two agree), actions a Box or Discrete.
     pub fn new(cfg: Config, context: &WorldModelContext) -> Result<Self> {
-        let (size, channels) = match &context.observation_space {
+        let (size, channels, channels_first) = match &context.observation_space {
             Space::Box(b) if b.dtype == DType::U8 && b.shape.len() == 3 && b.shape[0] == b.shape[1] => {
-                (b.shape[0], b.shape[2])
+                (b.shape[0], b.shape[2], false)
+            }
+            Space::Box(b) if b.dtype == DType::U8 && b.shape.len() == 3 && b.shape[1] == b.shape[2] => {
+                (b.shape[1], b.shape[0], true)
             }
             other => {
                 return Err(Error::Unsupported(format!(
-                    "vae-mdnrnn needs square u8 image observations [S, S, C], got {}; use `linear` for vector observations",
+                    "vae-mdnrnn needs square u8 image observations, [S, S, C] or [C, S, S], got {}; \
+                     use `linear` for vector observations (for highway-env's Grayscale observation \
+                     set `observation_shape` to a square, e.g. `[env.config.observation] \
+                     observation_shape = [64, 64]`)",
                     serde_json::to_string(other).unwrap_or_default()
                 )));
             }
@@ -177,6 +188,7 @@ impl VaeMdnRnn {
             action_space: context.action_space.clone(),
             size,
             channels,
+            channels_first,
             action_width,
             params,
             vae,
@@ -193,9 +205,18 @@ impl VaeMdnRnn {
         self.params.count()
     }
 
-    /// `u8 [B, S, S, C]` to `f32 [B, C, S, S]` in [0, 1].
+    /// The layout of one observation.
+    fn frame_shape(&self) -> [usize; 3] {
+        if self.channels_first {
+            [self.channels, self.size, self.size]
+        } else {
+            [self.size, self.size, self.channels]
+        }
+    }
+
+    /// `u8 [B, S, S, C]` (or `[B, C, S, S]`) to `f32 [B, C, S, S]` in [0, 1].
     fn frames(&self, obs: TensorView<'_>) -> Result<CTensor> {
-        let want = [self.size, self.size, self.channels];
+        let want = self.frame_shape();
         let b = match obs.shape().split_first() {
             Some((&b, rest)) if rest == want => b,
             _ => {
@@ -208,8 +229,17 @@ impl VaeMdnRnn {
         let px = obs
             .as_u8()
             .ok_or_else(|| Error::Shape(format!("observations must be u8, got {}", obs.dtype())))?;
-        let t = CTensor::from_slice(px, (b, self.size, self.size, self.channels), &Device::Cpu).map_err(ce)?;
-        (t.to_dtype(CDType::F32).map_err(ce)?.permute((0, 3, 1, 2)).map_err(ce)? / 255.0).map_err(ce)
+        let [d1, d2, d3] = want;
+        let t = CTensor::from_slice(px, (b, d1, d2, d3), &Device::Cpu)
+            .map_err(ce)?
+            .to_dtype(CDType::F32)
+            .map_err(ce)?;
+        let t = if self.channels_first {
+            t
+        } else {
+            t.permute((0, 3, 1, 2)).map_err(ce)?
+        };
+        (t / 255.0).map_err(ce)
     }
 
     /// Actions `[B, A...]` as `f32 [B, A]` (one-hot for discrete actions).
@@ -381,10 +411,12 @@ impl WorldModel for VaeMdnRnn {
 
     fn decode(&mut self, z: TensorView<'_>) -> Result<Tensor> {
         let y = self.vae.decode(&self.latents(z)?)?;
-        let y = (y.permute((0, 2, 3, 1)).map_err(ce)? * 255.0)
-            .map_err(ce)?
-            .round()
-            .map_err(ce)?;
+        let y = if self.channels_first {
+            y
+        } else {
+            y.permute((0, 2, 3, 1)).map_err(ce)?
+        };
+        let y = (y * 255.0).map_err(ce)?.round().map_err(ce)?;
         let y = y.clamp(0f32, 255f32).map_err(ce)?.to_dtype(CDType::U8).map_err(ce)?;
         let shape = y.dims().to_vec();
         Tensor::from_u8(&shape, y.flatten_all().map_err(ce)?.to_vec1::<u8>().map_err(ce)?)

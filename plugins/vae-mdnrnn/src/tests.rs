@@ -367,3 +367,59 @@ fn kernels_is_a_config_key() {
     let e = serde_json::from_value::<Config>(serde_json::json!({"kernels": "gpu"})).unwrap_err();
     assert!(e.to_string().contains("unknown variant"), "{e}");
 }
+
+/// `[n, 64, 64, 3]` frames moved to `[n, 3, 64, 64]`.
+fn to_channels_first(hwc: &[u8], n: usize) -> Vec<u8> {
+    let mut v = vec![0u8; hwc.len()];
+    for i in 0..n {
+        for y in 0..64 {
+            for x in 0..64 {
+                for c in 0..3 {
+                    v[((i * 3 + c) * 64 + y) * 64 + x] = hwc[((i * 64 + y) * 64 + x) * 3 + c];
+                }
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn channels_first_frames_give_the_same_model() {
+    // highway-env's Grayscale observation is [stack, H, W]: the same weights must see the
+    // same pixels whichever axis carries the channels.
+    let last = ctx(Space::discrete(3));
+    let first = WorldModelContext {
+        observation_space: Space::uniform_box(&[3, 64, 64], DType::U8, 0.0, 255.0),
+        ..ctx(Space::discrete(3))
+    };
+    let mut a = VaeMdnRnn::new(small(), &last).unwrap();
+    let mut b = VaeMdnRnn::new(small(), &first).unwrap();
+    let hwc = disc_frames(2, 5);
+    let za = a
+        .encode(Tensor::from_u8(&[2, 64, 64, 3], hwc.clone()).unwrap().view())
+        .unwrap();
+    let chw = Tensor::from_u8(&[2, 3, 64, 64], to_channels_first(&hwc, 2)).unwrap();
+    let zb = b.encode(chw.view()).unwrap();
+    assert!(za.bitwise_eq(&zb));
+    // Decoded frames come back in the observation's own layout.
+    let da = a.decode(za.view()).unwrap();
+    let db = b.decode(zb.view()).unwrap();
+    assert_eq!(db.shape(), [2, 3, 64, 64]);
+    let da_first = to_channels_first(da.as_u8().unwrap(), 2);
+    assert_eq!(db.as_u8().unwrap(), &da_first[..]);
+    // A channels-last frame given to the channels-first model is a shape error.
+    let e = b
+        .encode(Tensor::from_u8(&[2, 64, 64, 3], hwc).unwrap().view())
+        .unwrap_err();
+    assert!(e.to_string().contains("expected [B, [3, 64, 64]"), "{e}");
+    let cfg = serde_json::to_value(small()).unwrap();
+    let report = check_world_model("vae-mdnrnn", &first, &mut || make(&cfg, &first));
+    assert!(report.passed(), "{report}");
+    // Neither square layout: refused with a hint.
+    let odd = WorldModelContext {
+        observation_space: Space::uniform_box(&[4, 128, 64], DType::U8, 0.0, 255.0),
+        ..ctx(Space::discrete(3))
+    };
+    let e = VaeMdnRnn::new(small(), &odd).err().unwrap().to_string();
+    assert!(e.contains("observation_shape"), "{e}");
+}
