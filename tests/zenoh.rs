@@ -13,6 +13,7 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
+use wm_core::EnvExt;
 use wm_env_zenoh::protocol::{self, Body, ErrorCode, Limits};
 use wm_env_zenoh::zenoh::Wait;
 use wm_env_zenoh::{Agent, NetConfig, RemoteEnv, StreamClient, ZenohEnvConfig};
@@ -218,6 +219,20 @@ fn the_python_simulator_passes_the_conformance_suite_and_rejects_bad_bytes() {
     assert!(code == ErrorCode::Malformed && m.contains("truncated"), "{m}");
     let (code, m) = ask("step", step);
     assert_eq!(code, ErrorCode::NotOpen, "{m}");
+
+    // The Python simulator offers paired topics, and an agent's steps go that way.
+    let cfg = ZenohEnvConfig {
+        id: "it-py-check".into(),
+        connect: Some(vec![endpoint(17502)]),
+        ..Default::default()
+    };
+    let mut env = RemoteEnv::with_agent(agent.clone(), cfg).unwrap();
+    let (obs, _) = env.reset_owned(Some(2)).unwrap();
+    for _ in 0..3 {
+        env.step_owned(&wm_core::Tensor::vector(vec![0.0, 0.5, 0.0])).unwrap();
+    }
+    assert_eq!(obs.shape(), [96, 96, 3]);
+    assert_eq!(agent.topic_requests(), 3);
 }
 
 #[test]

@@ -65,6 +65,7 @@ class Sim:
         deterministic = args.deterministic if args.deterministic is not None else "CarRacing" in args.env
         self.info = {"protocol": wz.VERSION, "mode": args.mode,
                      "rate_hz": args.rate if args.mode == "streaming" else None,
+                     "topics": args.mode == "lockstep",  # also takes step/render on call/*
                      "spec": {"id": args.env, "observation_space": self.obs_space,
                               "action_space": self.act_space, "render_size": render_size,
                               "max_episode_steps": self.env.spec.max_episode_steps,
@@ -241,6 +242,17 @@ def main():
     agents = session.liveliness().declare_subscriber(wz.key(args.name, "agent/*"), sim.agent_event,
                                                      history=True)
     queryable = session.declare_queryable(wz.key(args.name, "*"))
+    call_prefix = f"wmrun/{args.name}/call/"
+
+    def on_call(sample):  # paired topics: a request published on call/<op>, answered on answer/<agent>
+        payload = sample.payload.to_bytes()
+        reply = sim.handle(str(sample.key_expr)[len(call_prefix):], payload)
+        agent = wz.header_ids(payload)[1]
+        if agent:
+            session.put(wz.key(args.name, f"answer/{agent:016x}"), reply, express=True,
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+
+    calls = session.declare_subscriber(wz.key(args.name, "call/*"), on_call)
     stop = threading.Event()
     if args.mode == "streaming":
         threading.Thread(target=sim.stream, args=(session, stop), daemon=True).start()
@@ -260,6 +272,7 @@ def main():
     finally:
         stop.set()
         token.undeclare()
+        calls.undeclare()
         agents.undeclare()
         session.close()
 

@@ -153,11 +153,12 @@ fn percentile(sorted: &[Duration], p: f64) -> f64 {
     sorted[i].as_secs_f64() * 1e6
 }
 
-fn remote(ports: &[u16], pattern: &str) -> Box<dyn Env> {
+fn remote(ports: &[u16], pattern: &str, topics: bool) -> Box<dyn Env> {
     let cfg = ZenohEnvConfig {
         id: pattern.into(),
         connect: Some(ports.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect()),
         timeout: 10.0,
+        topics,
         ..Default::default()
     };
     Box::new(RemoteEnv::new(cfg).unwrap())
@@ -202,25 +203,24 @@ fn main() {
         let _servers = start_sims(env, max, base_port);
         let ports: Vec<u16> = (0..max as u16).map(|i| base_port + i).collect();
         let pattern = format!("bench-{env}-*");
-        let mut t = run_one(remote(&ports[..1], &format!("bench-{env}-0")), steps);
-        let zenoh_us = t.iter().sum::<Duration>().as_secs_f64() * 1e6 / steps as f64;
-        t.sort();
-        row(
-            "zenoh, 1 sim",
-            1e6 / zenoh_us,
-            Some((percentile(&t, 0.5), percentile(&t, 0.99))),
-        );
-        println!(
-            "{env:<10} {:<34} {:>11} {:>10.1}",
-            "  added per step (zenoh - local)",
-            "",
-            zenoh_us - local_us
-        );
+        // Queries for every request (as before paired topics), then paired topics.
+        for (what, topics) in [("zenoh, 1 sim, queries", false), ("zenoh, 1 sim, paired topics", true)] {
+            let mut t = run_one(remote(&ports[..1], &format!("bench-{env}-0"), topics), steps);
+            let zenoh_us = t.iter().sum::<Duration>().as_secs_f64() * 1e6 / steps as f64;
+            t.sort();
+            row(what, 1e6 / zenoh_us, Some((percentile(&t, 0.5), percentile(&t, 0.99))));
+            println!(
+                "{env:<10} {:<34} {:>11} {:>10.1}",
+                "  added per step (zenoh - local)",
+                "",
+                zenoh_us - local_us
+            );
+        }
         for &n in sims.iter().filter(|&&n| n > 1) {
             let local: Vec<Box<dyn Env>> = (0..n).map(|_| make(env)).collect();
             let sps = run_vec(local, n.min(cores), steps);
             row(&format!("in-process, {n} envs, {} threads", n.min(cores)), sps, None);
-            let envs: Vec<Box<dyn Env>> = (0..n).map(|_| remote(&ports[..n], &pattern)).collect();
+            let envs: Vec<Box<dyn Env>> = (0..n).map(|_| remote(&ports[..n], &pattern, true)).collect();
             let sps = run_vec(envs, n, steps);
             row(&format!("zenoh, {n} sims (vector env)"), sps, None);
         }

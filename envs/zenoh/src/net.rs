@@ -7,7 +7,13 @@
 //! | `wmrun/<sim>/alive` | liveliness token of a running simulator |
 //! | `wmrun/<sim>/{spec,open,reset,step,render,close}` | the simulator's queryable, one request kind per key |
 //! | `wmrun/<sim>/agent/<id>` | liveliness token of the agent driving `<sim>` (16 hex digits) |
+//! | `wmrun/<sim>/call/{step,render}` | the same requests as publications (paired topics) |
+//! | `wmrun/<sim>/answer/<id>` | the simulator's replies to agent `<id>`'s publications |
 //! | `wmrun/<sim>/stream/obs`, `wmrun/<sim>/stream/action` | streaming mode topics |
+//!
+//! Paired topics cost about half a query's round trip; an agent uses them for `step` and
+//! `render` when the simulator says it takes them ([`crate::protocol::SimInfo::topics`]) and
+//! its subscriber is matched, and queries otherwise (and always for the other requests).
 //!
 //! Without a zenoh config file, sessions are peers on loopback with multicast and gossip
 //! scouting off: simulators listen on `tcp/127.0.0.1:<port>` ([`DEFAULT_ENDPOINT`]) and agents
@@ -30,6 +36,16 @@ use zenoh::query::{ConsolidationMode, QueryTarget};
 pub const NAMESPACE: &str = "wmrun";
 /// Where a simulator listens, and an agent connects, by default.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// `wmrun/<sim>/call/<op>`: a request published on paired topics.
+pub fn call_key(sim: &str, op: &str) -> String {
+    format!("{NAMESPACE}/{sim}/call/{op}")
+}
+
+/// `wmrun/<sim>/answer/<agent>`: where the simulator publishes its replies to `agent`.
+pub fn answer_key(sim: &str, agent: u64) -> String {
+    format!("{NAMESPACE}/{sim}/answer/{agent:016x}")
+}
 
 /// `wmrun/<sim>/<op>`.
 pub fn key(sim: &str, op: &str) -> String {
@@ -231,6 +247,78 @@ impl RequestError {
 struct Claim {
     envs: usize,
     _token: LivelinessToken,
+    /// The paired topics to this simulator, made on first use.
+    link: Option<Arc<Mutex<Link>>>,
+}
+
+/// What arrives for a request sent on paired topics.
+enum Event {
+    /// A reply's bytes.
+    Reply(Vec<u8>),
+    /// The simulator's liveliness token went away.
+    Gone,
+}
+
+/// Paired topics to one simulator: a publisher per request kind, and the subscribers of
+/// this agent's answers and of the simulator's liveliness, both feeding one channel.
+struct Link {
+    publishers: HashMap<&'static str, zenoh::pubsub::Publisher<'static>>,
+    events: std::sync::mpsc::Receiver<Event>,
+    _answers: zenoh::pubsub::Subscriber<()>,
+    _alive: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Link {
+    fn new(session: &zenoh::Session, sim: &str, agent: u64) -> zenoh::Result<Link> {
+        let (tx, events) = std::sync::mpsc::channel();
+        let tx2 = tx.clone();
+        let answers = session
+            .declare_subscriber(answer_key(sim, agent))
+            .callback(move |s| {
+                let _ = tx.send(Event::Reply(s.payload().to_bytes().into_owned()));
+            })
+            .wait()?;
+        let alive = session
+            .liveliness()
+            .declare_subscriber(alive_key(sim))
+            .callback(move |s| {
+                if s.kind() == zenoh::sample::SampleKind::Delete {
+                    let _ = tx2.send(Event::Gone);
+                }
+            })
+            .wait()?;
+        let mut publishers = HashMap::new();
+        for op in ["step", "render"] {
+            let p = session
+                .declare_publisher(call_key(sim, op))
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .express(true)
+                .wait()?;
+            publishers.insert(op, p);
+        }
+        Ok(Link {
+            publishers,
+            events,
+            _answers: answers,
+            _alive: alive,
+        })
+    }
+
+    /// True when the simulator's subscriber for `op` is known here.
+    fn matched(&self, op: &str) -> bool {
+        self.publishers
+            .get(op)
+            .and_then(|p| p.matching_status().wait().ok())
+            .is_some_and(|m| m.matching())
+    }
+}
+
+/// One reply (or why there is none) while a request waits.
+enum Next {
+    Bytes(Vec<u8>),
+    ZenohError(String),
+    Timeout,
+    Ended(String),
 }
 
 /// One agent: a zenoh session, an id that simulators see in every request, and the
@@ -243,6 +331,7 @@ pub struct Agent {
     net: NetConfig,
     seq: AtomicU64,
     claims: Mutex<HashMap<String, Claim>>,
+    published: AtomicU64,
     /// Replies this agent rejected.
     pub rejections: Rejections,
 }
@@ -284,6 +373,7 @@ impl Agent {
             net: net.clone(),
             seq: AtomicU64::new(0),
             claims: Mutex::new(HashMap::new()),
+            published: AtomicU64::new(0),
             rejections: Rejections::default(),
         }))
     }
@@ -298,6 +388,11 @@ impl Agent {
         let a = Agent::open(net)?;
         map.insert(net.clone(), a.clone());
         Ok(a)
+    }
+
+    /// Requests this agent sent on paired topics so far (the others went as queries).
+    pub fn topic_requests(&self) -> u64 {
+        self.published.load(Ordering::Relaxed)
     }
 
     /// The id simulators see.
@@ -372,7 +467,14 @@ impl Agent {
             .declare_token(agent_key(sim, self.id))
             .wait()
             .map_err(|e| Error::other(format!("cannot declare the agent token for `{sim}`: {e}")))?;
-        claims.insert(sim.to_string(), Claim { envs: 1, _token: token });
+        claims.insert(
+            sim.to_string(),
+            Claim {
+                envs: 1,
+                _token: token,
+                link: None,
+            },
+        );
         Ok(true)
     }
 
@@ -400,9 +502,83 @@ impl Agent {
         limits: Limits,
         on_reply: impl FnOnce(Message<'_>) -> Result<T>,
     ) -> std::result::Result<T, RequestError> {
+        self.request_via(sim, body, want, timeout, limits, false, on_reply)
+    }
+
+    /// Declares the paired topics to `sim` (this agent's answer subscriber, the simulator's
+    /// liveliness subscriber, the call publishers), once per claim of `sim`. Call it after
+    /// [`Agent::claim`] and before the `Open` request, so that the simulator knows the answer
+    /// subscriber before any publication reaches it. Failing is not an error: requests then
+    /// go as queries (logged).
+    pub fn prepare_topics(&self, sim: &str) {
+        let mut claims = self.claims.lock().expect("claims");
+        let Some(claim) = claims.get_mut(sim) else { return };
+        if claim.link.is_some() {
+            return;
+        }
+        match Link::new(&self.session, sim, self.id) {
+            Ok(l) => claim.link = Some(Arc::new(Mutex::new(l))),
+            Err(e) => log(format!("paired topics to `{sim}` unavailable ({e}); using queries")),
+        }
+    }
+
+    /// The paired topics to `sim` for `op`, when prepared and the simulator's subscriber for
+    /// `op` is matched.
+    fn link(&self, sim: &str, op: &str) -> Option<Arc<Mutex<Link>>> {
+        let link = self.claims.lock().expect("claims").get(sim)?.link.clone()?;
+        let matched = link.lock().ok()?.matched(op);
+        matched.then_some(link)
+    }
+
+    /// [`Agent::request`], on paired topics when `topics` (the simulator takes them) and the
+    /// request is a `step` or `render`; any other request, or topics not matched yet, use a
+    /// query. Paired topics notice a simulator gone through its liveliness token.
+    #[allow(clippy::too_many_arguments)]
+    pub fn request_via<T>(
+        &self,
+        sim: &str,
+        body: &Body<'_>,
+        want: Kind,
+        timeout: Duration,
+        limits: Limits,
+        topics: bool,
+        on_reply: impl FnOnce(Message<'_>) -> Result<T>,
+    ) -> std::result::Result<T, RequestError> {
         let op = body.kind().op().expect("a request kind");
         let seq = self.seq.fetch_add(1, Ordering::Relaxed) + 1;
         let payload = encode(seq, self.id, body);
+        let deadline = Instant::now() + timeout;
+        let link = if topics && matches!(op, "step" | "render") {
+            self.link(sim, op)
+        } else {
+            None
+        };
+        if let Some(link) = link {
+            let link = link.lock().map_err(|_| RequestError::Lost("a poisoned link".into()))?;
+            // Replies to requests that timed out earlier are of no use now; a simulator that
+            // went away since the last request is lost now.
+            while let Ok(e) = link.events.try_recv() {
+                if let Event::Gone = e {
+                    return Err(RequestError::Lost(format!(
+                        "no simulator answered the {op} request (its liveliness token went away: it stopped)"
+                    )));
+                }
+            }
+            link.publishers[op]
+                .put(payload)
+                .wait()
+                .map_err(|e| RequestError::Lost(format!("cannot send the {op} request: {e}")))?;
+            self.published.fetch_add(1, Ordering::Relaxed);
+            let next = || match link
+                .events
+                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            {
+                Ok(Event::Reply(b)) => Next::Bytes(b),
+                Ok(Event::Gone) => Next::Ended("its liveliness token went away (it stopped)".into()),
+                Err(_) => Next::Timeout,
+            };
+            return self.replies(sim, op, seq, want, timeout, limits, next, on_reply);
+        }
         let replies = self
             .session
             .get(key(sim, op))
@@ -413,39 +589,55 @@ impl Agent {
             .timeout(timeout)
             .wait()
             .map_err(|e| RequestError::Lost(format!("cannot send the {op} request: {e}")))?;
-        let deadline = Instant::now() + timeout;
+        let next = || match replies.recv_deadline(deadline) {
+            Ok(Some(r)) => match r.result() {
+                Ok(s) => Next::Bytes(s.payload().to_bytes().into_owned()),
+                Err(e) => Next::ZenohError(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+            },
+            Ok(None) => Next::Timeout,
+            Err(_) => Next::Ended("it is not running, or unreachable".into()),
+        };
+        self.replies(sim, op, seq, want, timeout, limits, next, on_reply)
+    }
+
+    /// Takes replies from `next` until one answers request `seq` with `want` (or an error).
+    #[allow(clippy::too_many_arguments)]
+    fn replies<T>(
+        &self,
+        sim: &str,
+        op: &str,
+        seq: u64,
+        want: Kind,
+        timeout: Duration,
+        limits: Limits,
+        mut next: impl FnMut() -> Next,
+        on_reply: impl FnOnce(Message<'_>) -> Result<T>,
+    ) -> std::result::Result<T, RequestError> {
         let mut on_reply = Some(on_reply);
         let mut rejected = None;
         loop {
-            let reply = match replies.recv_deadline(deadline) {
-                Ok(Some(r)) => r,
-                Ok(None) => {
+            let bytes = match next() {
+                Next::Bytes(b) => b,
+                Next::Timeout => {
                     return Err(RequestError::Lost(format!(
                         "no reply to {op} within {:.1} s{}",
                         timeout.as_secs_f64(),
                         rejected.map(|r| format!(" ({r})")).unwrap_or_default()
                     )));
                 }
-                Err(_) => {
+                Next::Ended(why) => {
                     return Err(RequestError::Lost(format!(
-                        "no simulator answered the {op} request (it is not running, or unreachable){}",
+                        "no simulator answered the {op} request ({why}){}",
                         rejected.map(|r| format!("; {r}")).unwrap_or_default()
                     )));
                 }
-            };
-            let sample = match reply.result() {
-                Ok(s) => s,
-                Err(e) => {
-                    let why = format!(
-                        "a zenoh error reply: {}",
-                        String::from_utf8_lossy(&e.payload().to_bytes())
-                    );
+                Next::ZenohError(msg) => {
+                    let why = format!("a zenoh error reply: {msg}");
                     self.reject(sim, Reason::Malformed, &why);
                     rejected = Some(why);
                     continue;
                 }
             };
-            let bytes = sample.payload().to_bytes();
             match decode(&bytes, limits) {
                 Ok(m) if m.header.seq != seq || m.header.agent != self.id => {
                     let why = format!(

@@ -232,6 +232,12 @@ pub struct SimInfo {
     /// In streaming mode, the rate at which observations are published.
     #[serde(default)]
     pub rate_hz: Option<f64>,
+    /// In lockstep mode, the simulator also takes `step` and `render` requests published on
+    /// `wmrun/<sim>/call/<op>` and publishes its replies on `wmrun/<sim>/answer/<agent>`
+    /// (paired topics: about half a query's round trip). Absent (false) from simulators that
+    /// only answer queries, which agents then query.
+    #[serde(default)]
+    pub topics: bool,
     /// The env's spaces and promises.
     pub spec: EnvSpec,
 }
@@ -968,6 +974,7 @@ mod tests {
                 protocol: VERSION,
                 mode: Mode::Lockstep,
                 rate_hz: None,
+                topics: true,
                 spec,
             })),
             Body::Open { name: "tester".into() },

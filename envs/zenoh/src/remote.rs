@@ -43,6 +43,9 @@ pub struct ZenohEnvConfig {
     pub reconnect_timeout: f64,
     /// Largest message accepted, in bytes. Default 64 MiB.
     pub max_message_bytes: usize,
+    /// Send `step` and `render` on paired topics when the simulator takes them (about half
+    /// a query's round trip). Default true; false queries always.
+    pub topics: bool,
 }
 
 impl Default for ZenohEnvConfig {
@@ -56,6 +59,7 @@ impl Default for ZenohEnvConfig {
             connect_timeout: 10.0,
             reconnect_timeout: 600.0,
             max_message_bytes: crate::protocol::DEFAULT_MAX_MESSAGE_BYTES,
+            topics: true,
         }
     }
 }
@@ -154,6 +158,8 @@ pub struct RemoteEnv {
     lost_at: Option<Instant>,
     losses: u64,
     closed: bool,
+    /// The simulator driven now takes paired topics (and the config allows them).
+    topics: bool,
 }
 
 impl std::fmt::Debug for RemoteEnv {
@@ -199,10 +205,12 @@ impl RemoteEnv {
             lost_at: None,
             losses: 0,
             closed: false,
+            topics: false,
             cfg,
         };
         let deadline = Instant::now() + secs(env.cfg.connect_timeout);
         let (sim, info) = env.acquire(deadline, None)?;
+        env.topics = info.topics && env.cfg.topics;
         env.spec = info.spec;
         env.last_obs = env.spec.observation_space.zeros();
         env.sim = Some(sim);
@@ -323,6 +331,9 @@ impl RemoteEnv {
             }
             Err(e) => return Err(OpenError::Fatal(e)),
         }
+        if info.topics && self.cfg.topics {
+            self.agent.prepare_topics(sim);
+        }
         let open = Body::Open {
             name: self.agent.name().to_string(),
         };
@@ -362,7 +373,8 @@ impl RemoteEnv {
     }
 
     fn reconnect(&mut self, deadline: Instant) -> Result<()> {
-        let (sim, _) = self.acquire(deadline, Some(&self.spec.clone()))?;
+        let (sim, info) = self.acquire(deadline, Some(&self.spec.clone()))?;
+        self.topics = info.topics && self.cfg.topics;
         let after = self.lost_at.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0);
         log(format!("simulator `{sim}` answered after {after:.1} s: carrying on"));
         self.sim = Some(sim);
@@ -443,26 +455,29 @@ impl Env for RemoteEnv {
         };
         let t = self.timeout();
         let last = &mut self.last_obs;
-        let r = self.agent.request(&sim, &body, Kind::StepReply, t, self.limits, |m| {
-            let Body::StepReply {
-                reward,
-                terminated,
-                truncated,
-                obs: o,
-                info,
-            } = m.body
-            else {
-                unreachable!("the kind was checked")
-            };
-            o.write_into(&mut obs)?;
-            last.view_mut().copy_from(obs.as_view())?;
-            Ok(Transition {
-                reward,
-                terminated,
-                truncated,
-                info,
-            })
-        });
+        let topics = self.topics;
+        let r = self
+            .agent
+            .request_via(&sim, &body, Kind::StepReply, t, self.limits, topics, |m| {
+                let Body::StepReply {
+                    reward,
+                    terminated,
+                    truncated,
+                    obs: o,
+                    info,
+                } = m.body
+                else {
+                    unreachable!("the kind was checked")
+                };
+                o.write_into(&mut obs)?;
+                last.view_mut().copy_from(obs.as_view())?;
+                Ok(Transition {
+                    reward,
+                    terminated,
+                    truncated,
+                    info,
+                })
+            });
         match r {
             Ok(t) => {
                 self.steps += 1;
@@ -496,8 +511,9 @@ impl Env for RemoteEnv {
         let Some(sim) = self.sim.clone() else {
             return Err(Error::other("the simulator was lost; reset() reconnects"));
         };
+        let (t, topics) = (self.timeout(), self.topics);
         self.agent
-            .request(&sim, &Body::Render, Kind::Frame, self.timeout(), self.limits, |m| {
+            .request_via(&sim, &Body::Render, Kind::Frame, t, self.limits, topics, |m| {
                 let Body::Frame { frame: f } = m.body else {
                     unreachable!("the kind was checked")
                 };

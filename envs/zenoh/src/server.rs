@@ -16,12 +16,14 @@
 //! Requests that do not decode are answered with an error, logged and counted
 //! ([`Server::rejections`]); the env is always called through an [`EnvGuard`].
 
-use crate::net::{NAMESPACE, NetConfig, agent_of_key, alive_key, key, log, stream_action_key, stream_obs_key};
+use crate::net::{
+    NAMESPACE, NetConfig, agent_of_key, alive_key, answer_key, call_key, key, log, stream_action_key, stream_obs_key,
+};
 use crate::protocol::{
     Body, ErrorCode, HEADER_LEN, Kind, Limits, Message, Mode, Reason, Rejections, SimInfo, VERSION, WireTensor, decode,
     encode,
 };
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -29,7 +31,7 @@ use std::time::{Duration, Instant};
 use wm_core::{Env, EnvGuard, EnvSpec, Error, Info, Result, Tensor};
 use zenoh::Wait;
 use zenoh::query::Query;
-use zenoh::sample::SampleKind;
+use zenoh::sample::{Sample, SampleKind};
 
 /// How to serve an env.
 #[derive(Clone, Debug)]
@@ -50,6 +52,9 @@ pub struct ServeOptions {
     /// An owner that never showed a liveliness token loses the simulator to another agent
     /// after this long without a request.
     pub takeover_after: Duration,
+    /// Lockstep: also take `step` and `render` on paired topics (default true; agents then
+    /// use them, see [`SimInfo::topics`]). False serves queries only, as older simulators.
+    pub topics: bool,
 }
 
 impl ServeOptions {
@@ -63,6 +68,7 @@ impl ServeOptions {
             seed: None,
             limits: Limits::default(),
             takeover_after: Duration::from_secs(10),
+            topics: true,
         }
     }
 }
@@ -92,6 +98,7 @@ pub struct Server {
     name: String,
     endpoints: Vec<String>,
     rejections: Arc<Rejections>,
+    topic_requests: Arc<std::sync::atomic::AtomicU64>,
     stop: Arc<AtomicBool>,
     stream: Option<JoinHandle<()>>,
     session: zenoh::Session,
@@ -335,6 +342,7 @@ impl Server {
             protocol: VERSION,
             mode: opts.mode,
             rate_hz: (opts.mode == Mode::Streaming).then_some(opts.rate_hz),
+            topics: opts.mode == Mode::Lockstep && opts.topics,
             spec: spec.clone(),
         };
         let state = Arc::new(Mutex::new(State {
@@ -388,6 +396,69 @@ impl Server {
             .map_err(|e| zerr("declare its queryable", e))?;
         parts.push(Box::new(queryable));
 
+        let topic_requests = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        if opts.mode == Mode::Lockstep && opts.topics {
+            let counter = topic_requests.clone();
+            // Paired topics: the same requests as publications, answered on the agent's own
+            // answer key, in the zenoh thread that delivers them (as the queryable does).
+            let (st, rj, limits) = (state.clone(), rejections.clone(), opts.limits);
+            let prefix = format!("{NAMESPACE}/{}/call/", opts.name);
+            let (name, replier) = (opts.name.clone(), session.clone());
+            let publishers: Mutex<HashMap<u64, zenoh::pubsub::Publisher<'static>>> = Mutex::new(HashMap::new());
+            let calls = session
+                .declare_subscriber(call_key(&opts.name, "*"))
+                .callback(move |sample: Sample| {
+                    let op = sample
+                        .key_expr()
+                        .as_str()
+                        .strip_prefix(prefix.as_str())
+                        .unwrap_or("")
+                        .to_string();
+                    let bytes = sample.payload().to_bytes();
+                    counter.fetch_add(1, Ordering::Relaxed);
+                    let (seq, agent) = header_ids(&bytes);
+                    let reply = match st.lock() {
+                        Ok(mut s) => s.handle(&op, &bytes, limits, &rj),
+                        Err(_) => error_reply(
+                            seq,
+                            agent,
+                            ErrorCode::Env,
+                            "the simulator's env panicked earlier".into(),
+                        ),
+                    };
+                    if agent == 0 {
+                        // Too short to say who sent it: nobody to answer (handle counted it).
+                        return;
+                    }
+                    let Ok(mut pubs) = publishers.lock() else { return };
+                    if !pubs.contains_key(&agent) {
+                        if pubs.len() >= 64 {
+                            pubs.clear();
+                        }
+                        match replier
+                            .declare_publisher(answer_key(&name, agent))
+                            .congestion_control(zenoh::qos::CongestionControl::Block)
+                            .express(true)
+                            .wait()
+                        {
+                            Ok(p) => {
+                                pubs.insert(agent, p);
+                            }
+                            Err(e) => {
+                                log(format!("cannot answer agent {agent:016x}: {e}"));
+                                return;
+                            }
+                        }
+                    }
+                    if let Err(e) = pubs[&agent].put(reply).wait() {
+                        log(format!("cannot send a reply: {e}"));
+                    }
+                })
+                .wait()
+                .map_err(|e| zerr("declare its call subscriber", e))?;
+            parts.push(Box::new(calls));
+        }
+
         let st = state.clone();
         let agents = session
             .liveliness()
@@ -426,6 +497,7 @@ impl Server {
             name: opts.name,
             endpoints,
             rejections,
+            topic_requests,
             stop,
             stream,
             session,
@@ -446,6 +518,11 @@ impl Server {
     /// Requests (and streamed actions) rejected so far.
     pub fn rejections(&self) -> &Rejections {
         &self.rejections
+    }
+
+    /// Requests received on paired topics so far (the rest came as queries).
+    pub fn topic_requests(&self) -> u64 {
+        self.topic_requests.load(Ordering::Relaxed)
     }
 
     /// The zenoh session (for tests that send raw bytes).

@@ -48,7 +48,7 @@ fn net(ports: &[u16]) -> NetConfig {
 
 #[test]
 fn a_served_env_passes_the_conformance_suite_over_zenoh() {
-    let _server = serve("conf", 17401, Mode::Lockstep);
+    let server = serve("conf", 17401, Mode::Lockstep);
     let cfg = env_config("conf", &[17401]);
     let report = check_env(
         "zenoh:conf",
@@ -68,6 +68,80 @@ fn a_served_env_passes_the_conformance_suite_over_zenoh() {
         let (b, tb) = local.step_owned(&act).unwrap();
         assert!(a.bitwise_eq(&b) && ta.reward.to_bits() == tb.reward.to_bits());
     }
+    // The steps went on paired topics (the simulator offers them).
+    assert!(server.topic_requests() >= 10, "{}", server.topic_requests());
+}
+
+#[test]
+fn a_simulator_without_paired_topics_is_queried_and_bad_publications_are_counted() {
+    // Queries only (as a simulator that does not set `topics`): the same episode.
+    let mut opts = ServeOptions::new("plain");
+    opts.net.listen = Some(vec![endpoint(17420)]);
+    opts.topics = false;
+    let plain = Server::start(reach(serde_json::json!({"max_steps": 40})), opts).unwrap();
+    let topics = serve("topics", 17421, Mode::Lockstep);
+    let act = Tensor::from_f32(&[2], vec![0.5, 0.1]).unwrap();
+    let mut a = RemoteEnv::new(env_config("plain", &[17420])).unwrap();
+    let mut b = RemoteEnv::new(env_config("topics", &[17421])).unwrap();
+    let (oa, _) = a.reset_owned(Some(3)).unwrap();
+    let (ob, _) = b.reset_owned(Some(3)).unwrap();
+    assert!(oa.bitwise_eq(&ob));
+    for _ in 0..5 {
+        let (oa, ta) = a.step_owned(&act).unwrap();
+        let (ob, tb) = b.step_owned(&act).unwrap();
+        assert!(oa.bitwise_eq(&ob) && ta.reward.to_bits() == tb.reward.to_bits());
+    }
+    assert_eq!(plain.topic_requests(), 0);
+    assert!(topics.topic_requests() >= 5);
+
+    // Publications that do not decode: answered on the sender's answer key when the header
+    // names an agent, dropped when it cannot; counted either way; serving goes on.
+    let raw = Agent::open(&net(&[17421])).unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _answers = raw
+        .session()
+        .declare_subscriber("wmrun/topics/answer/0000000000000007")
+        .callback(move |s| {
+            let _ = tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .unwrap();
+    let publisher = raw
+        .session()
+        .declare_publisher("wmrun/topics/call/step")
+        .wait()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !publisher.matching_status().wait().unwrap().matching() {
+        assert!(
+            Instant::now() < deadline,
+            "the simulator's call subscriber never matched"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let before = topics.rejections().get(Reason::Malformed) + topics.rejections().get(Reason::Truncated);
+    publisher.put(b"hi".to_vec()).wait().unwrap();
+    let step = protocol::encode(
+        1,
+        7,
+        &Body::Step {
+            episode: 1,
+            action: protocol::WireTensor::View(act.view()),
+        },
+    );
+    publisher.put(step[..step.len() - 3].to_vec()).wait().unwrap();
+    let reply = rx.recv_timeout(Duration::from_secs(5)).expect("an answer to agent 7");
+    match protocol::decode(&reply, Limits::default()).unwrap().body {
+        Body::Error { code, message } => {
+            assert_eq!(code, ErrorCode::Malformed, "{message}");
+            assert!(message.contains("truncated"), "{message}");
+        }
+        other => panic!("expected an error, got {other:?}"),
+    }
+    let after = topics.rejections().get(Reason::Malformed) + topics.rejections().get(Reason::Truncated);
+    assert_eq!(after - before, 2, "{}", topics.rejections().summary());
+    let (o, _) = b.step_owned(&act).unwrap();
+    assert_eq!(o.shape(), oa.shape());
 }
 
 #[test]
