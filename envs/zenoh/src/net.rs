@@ -263,6 +263,7 @@ enum Event {
 /// this agent's answers and of the simulator's liveliness, both feeding one channel.
 struct Link {
     publishers: HashMap<&'static str, zenoh::pubsub::Publisher<'static>>,
+    matched: std::collections::HashSet<&'static str>,
     events: std::sync::mpsc::Receiver<Event>,
     _answers: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::pubsub::Subscriber<()>,
@@ -298,18 +299,28 @@ impl Link {
         }
         Ok(Link {
             publishers,
+            matched: Default::default(),
             events,
             _answers: answers,
             _alive: alive,
         })
     }
 
-    /// True when the simulator's subscriber for `op` is known here.
-    fn matched(&self, op: &str) -> bool {
-        self.publishers
+    /// True when the simulator's subscriber for `op` is known here (asked until it is once;
+    /// a restarted simulator gets a new link).
+    fn matched(&mut self, op: &'static str) -> bool {
+        if self.matched.contains(op) {
+            return true;
+        }
+        let yes = self
+            .publishers
             .get(op)
             .and_then(|p| p.matching_status().wait().ok())
-            .is_some_and(|m| m.matching())
+            .is_some_and(|m| m.matching());
+        if yes {
+            self.matched.insert(op);
+        }
+        yes
     }
 }
 
@@ -524,7 +535,7 @@ impl Agent {
 
     /// The paired topics to `sim` for `op`, when prepared and the simulator's subscriber for
     /// `op` is matched.
-    fn link(&self, sim: &str, op: &str) -> Option<Arc<Mutex<Link>>> {
+    fn link(&self, sim: &str, op: &'static str) -> Option<Arc<Mutex<Link>>> {
         let link = self.claims.lock().expect("claims").get(sim)?.link.clone()?;
         let matched = link.lock().ok()?.matched(op);
         matched.then_some(link)
