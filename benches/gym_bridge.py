@@ -3,9 +3,9 @@
 Usage (in the project venv, after `cargo build --release` with PYO3_PYTHON=.venv/bin/python):
 
     .venv/bin/python benches/gym_bridge.py [--steps 20000] [--carracing-steps 1000]
-        [--wmrun target/release/wmrun]
+        [--highway-steps 300] [--wmrun target/release/wmrun]
 
-For each env (CartPole-v1, CarRacing-v3) it times a plain Python loop (`env.step(action)` with
+For each env (CartPole-v1, CarRacing-v3, highway-fast-v0) it times a plain Python loop (`env.step(action)` with
 actions sampled beforehand, `reset()` when an episode ends), then `wmrun bench --env gym:ID`,
 which drives the same env through the bridge on one thread via EnvGuard (the first line of its
 table: 1 env, 1 thread), and prints both in microseconds per step and their ratio. The env is
@@ -18,6 +18,7 @@ import subprocess
 import time
 
 import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-fast-v0, as the bridge does for highway ids)
 import numpy as np
 
 
@@ -53,10 +54,12 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=20000, help="steps for CartPole-v1")
     p.add_argument("--carracing-steps", type=int, default=1000, help="steps for CarRacing-v3")
+    p.add_argument("--highway-steps", type=int, default=300, help="steps for highway-fast-v0")
     p.add_argument("--wmrun", default="target/release/wmrun")
     a = p.parse_args()
     print(f"{'env':<16} {'steps':>7} {'python us/step':>15} {'bridge us/step':>15} {'bridge/python':>14}")
-    for env_id, steps in [("CartPole-v1", a.steps), ("CarRacing-v3", a.carracing_steps)]:
+    envs = [("CartPole-v1", a.steps), ("CarRacing-v3", a.carracing_steps), ("highway-fast-v0", a.highway_steps)]
+    for env_id, steps in envs:
         py = python_loop(env_id, steps)
         br = bridge(a.wmrun, env_id, steps)
         print(f"{env_id:<16} {steps:>7} {py:>15.2f} {br:>15.2f} {br / py:>14.3f}")
