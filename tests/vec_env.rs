@@ -185,3 +185,42 @@ fn episode_seeds_differ_per_env_and_episode() {
     assert_eq!(s.len(), 16);
     assert_ne!(episode_seed(5, 0, 0), episode_seed(6, 0, 0));
 }
+
+/// Two vectors of 2 envs seeded as slices 0..2 and 2..4 play exactly the episodes of one
+/// vector of 4 (what rollout workers rely on); a slice seeded from 0 is not the second half.
+#[test]
+fn slices_of_a_vector_play_its_episodes() {
+    let cfg = serde_json::json!({"max_steps": 7});
+    let mut whole = VecEnv::with_episode_seeds(reach_envs(4, cfg.clone()), 1).unwrap();
+    let mut lo = VecEnv::with_episode_seeds_from(reach_envs(2, cfg.clone()), 1, 0).unwrap();
+    let mut hi = VecEnv::with_episode_seeds_from(reach_envs(2, cfg.clone()), 1, 2).unwrap();
+    let mut wrong = VecEnv::with_episode_seeds_from(reach_envs(2, cfg), 1, 0).unwrap();
+    for v in [&mut whole, &mut lo, &mut hi, &mut wrong] {
+        v.reset(Some(11)).unwrap();
+    }
+    let half = |t: &Tensor, first: usize| -> Tensor {
+        let rows: Vec<_> = (first..first + 2).map(|i| t.view().row(i).unwrap()).collect();
+        Tensor::stack(&rows).unwrap()
+    };
+    let mut differs = false;
+    // 20 steps cross two automatic resets of every env.
+    for step in 0..20 {
+        let a = Tensor::from_f32(&[4, 2], (0..8).map(|k| ((k + step) % 3) as f32 - 1.0).collect()).unwrap();
+        let w = whole.step(a.view()).unwrap();
+        let l = lo.step(half(&a, 0).view()).unwrap();
+        let h = hi.step(half(&a, 2).view()).unwrap();
+        wrong.step(half(&a, 2).view()).unwrap();
+        assert_eq!(w.rewards[..2], l.rewards[..], "step {step}");
+        assert_eq!(w.rewards[2..], h.rewards[..], "step {step}");
+        assert!(
+            half(whole.observations(), 0).bitwise_eq(lo.observations()),
+            "step {step}"
+        );
+        assert!(
+            half(whole.observations(), 2).bitwise_eq(hi.observations()),
+            "step {step}"
+        );
+        differs |= !half(whole.observations(), 2).bitwise_eq(wrong.observations());
+    }
+    assert!(differs, "a slice seeded from env 0 must not replay envs 2..4");
+}

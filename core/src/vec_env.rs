@@ -80,6 +80,8 @@ pub struct Replay {
 
 struct Slot {
     index: usize,
+    /// The env index its seeds derive from: `index` plus the vector's first seed index.
+    seed_index: usize,
     env: EnvGuard<Box<dyn Env>>,
     episode_return: f64,
     length: u64,
@@ -94,13 +96,13 @@ impl Slot {
         match (&mut self.episode_seeds, seed) {
             (Some(es), Some(base)) => {
                 *es = (base, 0);
-                Some(episode_seed(base, self.index, 0))
+                Some(episode_seed(base, self.seed_index, 0))
             }
             (Some(es), None) => {
                 es.1 += 1;
-                Some(episode_seed(es.0, self.index, es.1))
+                Some(episode_seed(es.0, self.seed_index, es.1))
             }
-            (None, s) => s.map(|s| s.wrapping_add(self.index as u64)),
+            (None, s) => s.map(|s| s.wrapping_add(self.seed_index as u64)),
         }
     }
 
@@ -278,13 +280,21 @@ impl VecEnv {
     /// Builds a vector env. All envs must have the same spec. `threads <= 1` steps them in
     /// the calling thread; otherwise `threads - 1` worker threads share the work with it.
     pub fn new(envs: Vec<Box<dyn Env>>, threads: usize) -> Result<Self> {
-        Self::build(envs, threads, None, None)
+        Self::build(envs, threads, None, None, 0)
     }
 
     /// [`VecEnv::new`] in episode-seed mode: after `reset(Some(s))`, every episode `k` of
     /// env `i` (the first and every automatic reset) starts from [`episode_seed`]`(s, i, k)`.
     pub fn with_episode_seeds(envs: Vec<Box<dyn Env>>, threads: usize) -> Result<Self> {
-        Self::build(envs, threads, Some(0), None)
+        Self::build(envs, threads, Some(0), None, 0)
+    }
+
+    /// [`VecEnv::with_episode_seeds`] for a slice of a larger vector: env `i` takes the
+    /// seeds of env `first + i` of the whole, so `k` vectors of `m` envs built with
+    /// `first = 0, m, 2m, ...` (rollout workers) play exactly the episodes of one vector of
+    /// `k * m` envs.
+    pub fn with_episode_seeds_from(envs: Vec<Box<dyn Env>>, threads: usize, first: usize) -> Result<Self> {
+        Self::build(envs, threads, Some(0), None, first)
     }
 
     /// An episode-seed-mode vector brought back to where a checkpoint left it: env `i` is
@@ -301,7 +311,7 @@ impl VecEnv {
                 envs.len()
             )));
         }
-        Self::build(envs, threads, Some(base), Some(replays))
+        Self::build(envs, threads, Some(base), Some(replays), 0)
     }
 
     /// The envs whose replay in [`VecEnv::resume`] ended early (not deterministic).
@@ -314,11 +324,13 @@ impl VecEnv {
         threads: usize,
         episode_seeds: Option<u64>,
         replays: Option<&[Replay]>,
+        first_seed_index: usize,
     ) -> Result<Self> {
         let mut slots = Vec::with_capacity(envs.len());
         for (index, env) in envs.into_iter().enumerate() {
             slots.push(Slot {
                 index,
+                seed_index: first_seed_index + index,
                 env: EnvGuard::new(env)?,
                 episode_return: 0.0,
                 length: 0,
@@ -347,7 +359,11 @@ impl VecEnv {
                 let i = slot.index;
                 slot.episode_seeds = Some((base, r.episode));
                 slot.env
-                    .reset(Some(episode_seed(base, i, r.episode)), &Info::new(), o.reborrow())
+                    .reset(
+                        Some(episode_seed(base, slot.seed_index, r.episode)),
+                        &Info::new(),
+                        o.reborrow(),
+                    )
                     .map_err(|e| with_index(i, e))?;
                 for a in &r.actions {
                     let (t, _) = caught_env(i, || slot.step(a.view(), o.reborrow(), f.reborrow()))?;

@@ -77,6 +77,52 @@ pub struct RunSection {
     pub imagination_done_threshold: f64,
     /// Write TensorBoard event files into `<run>/tensorboard`. Default true.
     pub tensorboard: bool,
+    /// Rollout workers in other processes or on other machines (`[run.workers]`).
+    pub workers: WorkersSection,
+}
+
+/// Rollout workers (TOML `[run.workers]`): with `count > 0` the run is a learner that
+/// publishes its weights over zenoh and trains on the rollouts of `count` `wmrun worker`
+/// processes, each running `num_envs / count` of the run's envs (docs/PROTOCOL.md,
+/// "Rollout workers").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorkersSection {
+    /// Number of workers (0 = collect in this process). Default 0.
+    pub count: usize,
+    /// The learner's name, which workers give as `--learner`. Default `wmrun`.
+    pub name: String,
+    /// Endpoints to listen on. Default `["tcp/127.0.0.1:7448"]` (without `zenoh_config`).
+    pub listen: Vec<String>,
+    /// Endpoints to connect to (e.g. a zenoh router). Default none.
+    pub connect: Vec<String>,
+    /// A zenoh config file (JSON5). Default none.
+    pub zenoh_config: Option<String>,
+    /// Once one worker's rollout is in, seconds to wait for the others before learning
+    /// from those that came (the rest are logged as missing). Default 60.
+    pub timeout_s: f64,
+    /// Seconds to wait when no worker sends anything before giving up with an error (the
+    /// last checkpoint stays). Default 600.
+    pub wait_s: f64,
+    /// Accept rollouts collected with weights up to this many versions old (PPO's ratio
+    /// against their recorded log-probabilities corrects for them, within its clip);
+    /// older ones are dropped and counted. Default 0 (on-policy only).
+    pub max_staleness: u64,
+}
+
+impl Default for WorkersSection {
+    fn default() -> Self {
+        WorkersSection {
+            count: 0,
+            name: "wmrun".into(),
+            listen: vec![],
+            connect: vec![],
+            zenoh_config: None,
+            timeout_s: 60.0,
+            wait_s: 600.0,
+            max_staleness: 0,
+        }
+    }
 }
 
 impl Default for RunSection {
@@ -106,6 +152,7 @@ impl Default for RunSection {
             imagination_temperature: 1.0,
             imagination_done_threshold: 0.5,
             tensorboard: true,
+            workers: WorkersSection::default(),
         }
     }
 }
@@ -132,6 +179,15 @@ impl RunSection {
         }
         if !(self.imagination_temperature.is_finite() && self.imagination_temperature > 0.0) {
             return Err(Error::config("run.imagination_temperature", "must be > 0"));
+        }
+        let w = &self.workers;
+        for (k, v) in [("timeout_s", w.timeout_s), ("wait_s", w.wait_s)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::config(
+                    format!("run.workers.{k}"),
+                    "must be a positive number of seconds",
+                ));
+            }
         }
         if !(0.0..=1.0).contains(&self.imagination_done_threshold) {
             return Err(Error::config("run.imagination_done_threshold", "must be in [0, 1]"));

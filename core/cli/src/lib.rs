@@ -16,6 +16,8 @@ pub mod eval;
 pub mod pictures;
 pub mod presets;
 pub mod registry;
+pub(crate) mod rollout;
 pub mod serve;
 pub mod train;
 pub mod train_wm;
+pub mod workers;

@@ -48,6 +48,8 @@ enum Command {
     TrainWm(TrainWmArgs),
     /// Serve an env over zenoh as a simulator that `--env zenoh:NAME` drives (docs/PROTOCOL.md).
     Serve(wmrun::serve::ServeArgs),
+    /// Collect rollouts for a learner (`wmrun train` with `run.workers.count > 0`) over zenoh.
+    Worker(wmrun::workers::WorkerArgs),
 }
 
 #[derive(Args, Debug)]
@@ -284,6 +286,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Some(Command::Check(a)) => check(&cli.plugins, a),
         Some(Command::Serve(a)) => wmrun::serve::serve(&registry()?, a),
+        Some(Command::Worker(a)) => wmrun::workers::worker(&registry()?, a),
         Some(Command::Config(a)) => {
             let overrides = Overrides {
                 env: a.env,

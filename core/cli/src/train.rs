@@ -36,6 +36,7 @@
 use crate::config::RunConfig;
 use crate::curve;
 use crate::registry::Registry;
+use crate::rollout::{RealData, Rollout, collect};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -174,7 +175,7 @@ impl Agent {
 }
 
 /// Copies rows `rows` of a `[B, ...]` state from `fresh` into `state`.
-fn reset_rows(state: &mut Tensor, fresh: &Tensor, rows: &[usize]) -> Result<()> {
+pub(crate) fn reset_rows(state: &mut Tensor, fresh: &Tensor, rows: &[usize]) -> Result<()> {
     let width = state.numel() / state.shape()[0].max(1);
     let src = fresh
         .as_f32()
@@ -189,13 +190,13 @@ fn reset_rows(state: &mut Tensor, fresh: &Tensor, rows: &[usize]) -> Result<()> 
     Ok(())
 }
 
-fn stack(items: &[Tensor]) -> Result<Tensor> {
+pub(crate) fn stack(items: &[Tensor]) -> Result<Tensor> {
     let v: Vec<_> = items.iter().map(|t| t.view()).collect();
     Tensor::stack(&v)
 }
 
 /// Rows `rows` of a `[B, ...]` tensor, stacked.
-fn gather(t: &Tensor, rows: &[usize]) -> Result<Tensor> {
+pub(crate) fn gather(t: &Tensor, rows: &[usize]) -> Result<Tensor> {
     let v = t.view();
     let r: Vec<_> = rows.iter().map(|&i| v.row(i)).collect::<Result<_>>()?;
     Tensor::stack(&r)
@@ -326,7 +327,7 @@ struct TrainerState {
 const TRAINER_FORMAT: &str = "wmrun-trainer-v1";
 
 /// Tracks each env's current episode for checkpoints.
-struct EpisodeLog {
+pub(crate) struct EpisodeLog {
     episode: Vec<u64>,
     actions: Vec<Vec<Tensor>>,
 }
@@ -339,7 +340,7 @@ impl EpisodeLog {
         }
     }
 
-    fn record(&mut self, actions: &Tensor, dones: &[bool]) -> Result<()> {
+    pub(crate) fn record(&mut self, actions: &Tensor, dones: &[bool]) -> Result<()> {
         for (i, &d) in dones.iter().enumerate() {
             if d {
                 self.episode[i] += 1;
@@ -410,7 +411,7 @@ fn bad() -> Error {
     Error::Shape("trainer.json: the recorded actions do not match the action space".into())
 }
 
-fn progress_bar(len: u64, progress: bool, template: &str) -> ProgressBar {
+pub(crate) fn progress_bar(len: u64, progress: bool, template: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     if !progress || std::env::var_os("CI").is_some() {
         bar.set_draw_target(ProgressDrawTarget::hidden());
@@ -475,22 +476,6 @@ fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> Result<PathB
         },
     )?;
     Ok(ckpt)
-}
-
-/// What one real rollout recorded besides the policy's batch, for imagination and the
-/// world-model update.
-struct RealData {
-    /// `[T][N, ...obs]` observations the actions were taken on.
-    obs: Vec<Tensor>,
-    /// `[T][N, ...obs]` observations after each action (the final one at an episode end).
-    next_obs: Vec<Tensor>,
-    actions: Vec<Tensor>,
-    rewards: Vec<f32>,
-    terminated: Vec<u8>,
-    dones: Vec<bool>,
-    /// `[T][N, L]` latents and `[T][N, S]` world-model states at each step.
-    latents: Vec<Tensor>,
-    states: Vec<Tensor>,
 }
 
 /// Episode segments of the last rollout, for `sequence_batch`: one per env and episode part.
@@ -646,7 +631,7 @@ fn imagine(
 }
 
 /// Copies the single row of `src` (`[1, ...]`) into row `i` of `dst`.
-fn copy_row(dst: &mut Tensor, i: usize, src: &Tensor) -> Result<()> {
+pub(crate) fn copy_row(dst: &mut Tensor, i: usize, src: &Tensor) -> Result<()> {
     dst.view_mut().row_mut(i)?.copy_from(src.view().row(0)?)
 }
 
@@ -776,16 +761,32 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         Some(c) => Some(read_trainer_state(c)?),
         None => None,
     };
-    let envs = make_envs(registry, &mut config, n)?;
-    let mut venv = match &saved {
-        Some(st) => {
-            let space = envs[0].spec().action_space;
-            let (_, replays) = EpisodeLog::from_states(&st.envs, &space)?;
-            VecEnv::resume(envs, config.run.env_threads, config.run.seed, &replays)?
-        }
-        None => VecEnv::with_episode_seeds(envs, config.run.env_threads)?,
+    let workers = config.run.workers.count;
+    if workers > 0 && !n.is_multiple_of(workers) {
+        return Err(Error::config(
+            "run.workers.count",
+            format!("{workers} workers cannot share run.num_envs = {n} envs evenly; make num_envs a multiple"),
+        ));
+    }
+    // With rollout workers the learner keeps one env only to read the spec.
+    let envs = make_envs(registry, &mut config, if workers > 0 { 1 } else { n })?;
+    let (mut venv, spec) = if workers > 0 {
+        let mut envs = envs;
+        let spec = envs[0].spec();
+        let _ = envs[0].close();
+        (None, spec)
+    } else {
+        let v = match &saved {
+            Some(st) => {
+                let space = envs[0].spec().action_space;
+                let (_, replays) = EpisodeLog::from_states(&st.envs, &space)?;
+                VecEnv::resume(envs, config.run.env_threads, config.run.seed, &replays)?
+            }
+            None => VecEnv::with_episode_seeds(envs, config.run.env_threads)?,
+        };
+        let spec: EnvSpec = v.spec().clone();
+        (Some(v), spec)
     };
-    let spec: EnvSpec = venv.spec().clone();
     let mut agent = make_agent(registry, &mut config, &spec)?;
     let setup_start = Instant::now();
     if saved.is_none() {
@@ -817,14 +818,17 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
     // none (ppo-pixels) are fair.
     let mut wall_before = setup_start.elapsed().as_secs_f64();
     let mut log = EpisodeLog::new(n);
+    // The world model's recurrent state of the local envs (the workers keep their own).
     let mut state = match &mut agent.world_model {
-        Some(wm) => Some(wm.initial_state(n)?),
-        None => None,
+        Some(wm) if workers == 0 => Some(wm.initial_state(n)?),
+        _ => None,
     };
     match (&saved, &resume_from) {
         (Some(st), Some(ckpt)) => {
             agent.load(ckpt)?;
-            if !venv.diverged().is_empty() {
+            if let Some(venv) = &venv
+                && !venv.diverged().is_empty()
+            {
                 eprintln!(
                     "warning: envs {:?} did not replay to their checkpointed state (the env is not deterministic); \
                      they continue from a fresh episode",
@@ -855,9 +859,28 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             );
         }
         _ => {
-            venv.reset(Some(run.seed))?;
+            if let Some(venv) = &mut venv {
+                venv.reset(Some(run.seed))?;
+            }
         }
     }
+    let mut remote = if workers > 0 {
+        let mut welcome = config.clone();
+        welcome.run.presets = false;
+        // A resumed run's workers play new episodes, not the first ones again.
+        let seed_base = match &saved {
+            Some(st) => run.seed ^ st.iteration.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            None => run.seed,
+        };
+        Some(crate::workers::Remote::start(
+            &run,
+            welcome.to_toml()?,
+            seed_base,
+            &dir,
+        )?)
+    } else {
+        None
+    };
     let mut metrics_file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -896,110 +919,38 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         let train_wm = agent.world_model.is_some()
             && run.world_model_every > 0
             && (iteration as usize).is_multiple_of(run.world_model_every);
-        let keep_real = train_wm || run.imagination;
-        let mut real = RealData {
-            obs: vec![],
-            next_obs: vec![],
-            actions: vec![],
-            rewards: vec![],
-            terminated: vec![],
-            dones: vec![],
-            latents: vec![],
-            states: vec![],
+        // ---- 1. real rollout: here, or from the rollout workers -------------------------------
+        let mut worker_metrics = Metrics::new();
+        let Rollout {
+            batch,
+            real,
+            episodes,
+            n: got,
+        } = match (&mut venv, &mut remote) {
+            (Some(venv), _) => collect(
+                &mut agent,
+                venv,
+                &mut state,
+                Some(&mut log),
+                t_len,
+                train_wm || run.imagination,
+                &mut rng,
+                &bar,
+            )?,
+            (None, Some(remote)) => {
+                let seed = rng.random();
+                let (r, m) = remote.rollout(&agent, iteration, seed, train_wm, run.imagination, &bar)?;
+                worker_metrics = m;
+                r
+            }
+            (None, None) => unreachable!("a run has envs or workers"),
         };
-        let mut inputs = Vec::with_capacity(t_len);
-        let mut actions = Vec::with_capacity(t_len);
-        let (mut log_probs, mut values, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
-        let (mut terminated, mut truncated) = (Vec::new(), Vec::new());
-        let (mut trunc_index, mut trunc_inputs) = (Vec::new(), Vec::new());
-
-        // ---- 1. real rollout -------------------------------------------------------------
-        for t in 0..t_len {
-            let obs = venv.observations().clone();
-            let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
-            let out = agent.policy.act(x.view(), ActMode::Stochastic { seed: rng.random() })?;
-            let step = venv.step(out.actions.view())?;
-            env_steps += n as u64;
-            let dones: Vec<bool> = (0..n).map(|i| step.done(i)).collect();
-            let done_rows: Vec<usize> = (0..n).filter(|&i| dones[i]).collect();
-            if keep_real {
-                let mut next = venv.observations().clone();
-                for &i in &done_rows {
-                    copy_row(&mut next, i, &gather(venv.final_observations(), &[i])?)?;
-                }
-                real.next_obs.push(next);
-                if let (Some(z), Some(s)) = (&z, &state) {
-                    real.latents.push(z.clone());
-                    real.states.push(s.clone());
-                }
-            }
-            if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
-                let pred = wm.predict(s.view(), z.view(), out.actions.view())?;
-                *s = pred.state;
-                for (i, tr) in step.truncated.iter().enumerate() {
-                    if *tr && !step.terminated[i] {
-                        let fin = gather(venv.final_observations(), &[i])?;
-                        let zf = wm.encode(fin.view())?;
-                        let si = gather(s, &[i])?;
-                        let f = wm.features(zf.view(), si.view())?;
-                        trunc_index.push((t * n + i) as i64);
-                        trunc_inputs.push(f.view().row(0)?.to_tensor());
-                    }
-                }
-                if !done_rows.is_empty() {
-                    let fresh = wm.initial_state(n)?;
-                    reset_rows(s, &fresh, &done_rows)?;
-                }
-            } else {
-                for (i, tr) in step.truncated.iter().enumerate() {
-                    if *tr && !step.terminated[i] {
-                        trunc_index.push((t * n + i) as i64);
-                        trunc_inputs.push(venv.final_observations().view().row(i)?.to_tensor());
-                    }
-                }
-            }
-            log.record(&out.actions, &dones)?;
-            if keep_real {
-                real.obs.push(obs);
-                real.actions.push(out.actions.clone());
-                real.rewards.extend(step.rewards.iter().map(|&r| r as f32));
-                real.terminated.extend(step.terminated.iter().map(|&d| d as u8));
-                real.dones.extend(&dones);
-            }
-            inputs.push(x);
-            actions.push(out.actions);
-            log_probs.extend(out.log_probs);
-            values.extend(out.values);
-            rewards.extend(step.rewards.iter().map(|&r| r as f32));
-            terminated.extend(step.terminated.iter().map(|&d| d as u8));
-            truncated.extend(step.truncated.iter().map(|&d| d as u8));
-            for ep in venv.drain_episodes() {
-                returns.push(ep.episode_return, ep.length);
-                history.push((env_steps, ep.episode_return));
-            }
-            bar.inc(n as u64);
+        for ep in &episodes {
+            let at = env_steps + (ep.t as u64 + 1) * got as u64;
+            returns.push(ep.ret, ep.len);
+            history.push((at, ep.ret));
         }
-        let obs = venv.observations().clone();
-        let (next_inputs, _) = agent.inputs(obs.view(), state.as_ref())?;
-        let m = trunc_index.len();
-        let trunc_tensor = if m == 0 {
-            let mut shape = vec![0];
-            shape.extend_from_slice(&next_inputs.shape()[1..]);
-            Tensor::zeros(next_inputs.dtype(), &shape)
-        } else {
-            stack(&trunc_inputs)?
-        };
-        let batch = TensorDict::new()
-            .with(rollout::INPUTS, stack(&inputs)?)
-            .with(rollout::ACTIONS, stack(&actions)?)
-            .with(rollout::LOG_PROBS, Tensor::from_f32(&[t_len, n], log_probs)?)
-            .with(rollout::VALUES, Tensor::from_f32(&[t_len, n], values)?)
-            .with(rollout::REWARDS, Tensor::from_f32(&[t_len, n], rewards)?)
-            .with(rollout::TERMINATED, Tensor::from_u8(&[t_len, n], terminated)?)
-            .with(rollout::TRUNCATED, Tensor::from_u8(&[t_len, n], truncated)?)
-            .with(rollout::NEXT_INPUTS, next_inputs)
-            .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[m], trunc_index)?)
-            .with(rollout::TRUNCATED_INPUTS, trunc_tensor);
+        env_steps += (t_len * got) as u64;
         let rollout_s = iter_start.elapsed().as_secs_f64();
 
         // ---- 2. learn from it ------------------------------------------------------------------
@@ -1010,7 +961,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         // ---- 3. imagination -------------------------------------------------------------------
         let mut imagined_metrics = Metrics::new();
         if run.imagination && !real.latents.is_empty() {
-            let imagined = imagine(&mut agent, &real, n, &run, &mut rng)?;
+            let imagined = imagine(&mut agent, &real, got, &run, &mut rng)?;
             let r = imagined.get(rollout::REWARDS)?.as_f32().unwrap_or(&[]);
             let mean_r = r.iter().map(|&x| x as f64).sum::<f64>() / r.len().max(1) as f64;
             imagined_metrics = agent.policy.learn(&imagined)?;
@@ -1022,7 +973,10 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         let wm_start = Instant::now();
         let mut wm_metrics = Metrics::new();
         if train_wm && let Some(wm) = &mut agent.world_model {
-            wm_metrics = update_world_model(wm.as_mut(), &real, n, &run, &mut rng)?;
+            wm_metrics = update_world_model(wm.as_mut(), &real, got, &run, &mut rng)?;
+            if let Some(remote) = &mut remote {
+                remote.world_model_changed();
+            }
         }
         let wm_s = wm_start.elapsed().as_secs_f64();
         drop(real);
@@ -1041,7 +995,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         put("wall_time_s".into(), wall);
         put(
             "steps_per_sec".into(),
-            steps_per_iter as f64 / iter_start.elapsed().as_secs_f64().max(1e-9),
+            (t_len * got) as f64 / iter_start.elapsed().as_secs_f64().max(1e-9),
         );
         put("time/rollout_s".into(), rollout_s);
         put("time/learn_s".into(), learn_s);
@@ -1060,6 +1014,9 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         }
         for (k, v) in &wm_metrics {
             put(format!("world_model/{k}"), *v);
+        }
+        for (k, v) in &worker_metrics {
+            put(k.clone(), *v);
         }
         // JSON has no NaN: such values are written as null.
         writeln!(metrics_file, "{}", Json::Object(line))
@@ -1092,7 +1049,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
                 returns: returns.clone(),
                 history: history.clone(),
                 rng: RngState::of(&rng),
-                envs: log.states(),
+                envs: if workers > 0 { vec![] } else { log.states() },
                 wm_state: state
                     .as_ref()
                     .and_then(|s| s.as_f32().map(|v| v.to_vec()))
@@ -1104,7 +1061,12 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         }
     }
     bar.finish_and_clear();
-    venv.close()?;
+    if let Some(venv) = &mut venv {
+        venv.close()?;
+    }
+    if let Some(remote) = remote {
+        remote.finish("the run is finished");
+    }
     Ok(TrainSummary {
         dir,
         iterations,

@@ -590,12 +590,12 @@ fn body_size_hint(body: &Body<'_>) -> usize {
     }
 }
 
-fn put_str(out: &mut Vec<u8>, s: &str) {
+pub(crate) fn put_str(out: &mut Vec<u8>, s: &str) {
     out.extend_from_slice(&(s.len() as u32).to_le_bytes());
     out.extend_from_slice(s.as_bytes());
 }
 
-fn put_tensor(out: &mut Vec<u8>, t: &WireTensor<'_>) {
+pub(crate) fn put_tensor(out: &mut Vec<u8>, t: &WireTensor<'_>) {
     out.push(t.dtype().code() as u8);
     out.push(t.shape().len() as u8);
     for &d in t.shape() {
@@ -717,14 +717,24 @@ impl fmt::Display for DecodeError {
 
 impl std::error::Error for DecodeError {}
 
-struct Reader<'a> {
+pub(crate) struct Reader<'a> {
     buf: &'a [u8],
     pos: usize,
     limits: Limits,
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize, what: &'static str) -> std::result::Result<&'a [u8], DecodeError> {
+    /// A reader of `buf` from its start.
+    pub(crate) fn new(buf: &'a [u8], limits: Limits) -> Self {
+        Reader { buf, pos: 0, limits }
+    }
+
+    /// Bytes not read yet.
+    pub(crate) fn remaining(&self) -> usize {
+        self.buf.len() - self.pos
+    }
+
+    pub(crate) fn take(&mut self, n: usize, what: &'static str) -> std::result::Result<&'a [u8], DecodeError> {
         let have = self.buf.len() - self.pos;
         if n > have {
             return Err(DecodeError::Truncated { what, need: n, have });
@@ -734,11 +744,11 @@ impl<'a> Reader<'a> {
         Ok(s)
     }
 
-    fn u8(&mut self, what: &'static str) -> std::result::Result<u8, DecodeError> {
+    pub(crate) fn u8(&mut self, what: &'static str) -> std::result::Result<u8, DecodeError> {
         Ok(self.take(1, what)?[0])
     }
 
-    fn bool(&mut self, what: &'static str) -> std::result::Result<bool, DecodeError> {
+    pub(crate) fn bool(&mut self, what: &'static str) -> std::result::Result<bool, DecodeError> {
         match self.u8(what)? {
             0 => Ok(false),
             1 => Ok(true),
@@ -746,26 +756,26 @@ impl<'a> Reader<'a> {
         }
     }
 
-    fn u16(&mut self, what: &'static str) -> std::result::Result<u16, DecodeError> {
+    pub(crate) fn u16(&mut self, what: &'static str) -> std::result::Result<u16, DecodeError> {
         let b = self.take(2, what)?;
         Ok(u16::from_le_bytes([b[0], b[1]]))
     }
 
-    fn u32(&mut self, what: &'static str) -> std::result::Result<u32, DecodeError> {
+    pub(crate) fn u32(&mut self, what: &'static str) -> std::result::Result<u32, DecodeError> {
         let b = self.take(4, what)?;
         Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
     }
 
-    fn u64(&mut self, what: &'static str) -> std::result::Result<u64, DecodeError> {
+    pub(crate) fn u64(&mut self, what: &'static str) -> std::result::Result<u64, DecodeError> {
         let b = self.take(8, what)?;
         Ok(u64::from_le_bytes(b.try_into().expect("8 bytes")))
     }
 
-    fn f64(&mut self, what: &'static str) -> std::result::Result<f64, DecodeError> {
+    pub(crate) fn f64(&mut self, what: &'static str) -> std::result::Result<f64, DecodeError> {
         Ok(f64::from_bits(self.u64(what)?))
     }
 
-    fn str(&mut self, what: &'static str) -> std::result::Result<&'a str, DecodeError> {
+    pub(crate) fn str(&mut self, what: &'static str) -> std::result::Result<&'a str, DecodeError> {
         let n = self.u32(what)? as usize;
         if n > self.limits.max_message_bytes {
             return Err(DecodeError::Oversized {
@@ -777,12 +787,15 @@ impl<'a> Reader<'a> {
         std::str::from_utf8(b).map_err(|e| DecodeError::Malformed(format!("{what} is not UTF-8: {e}")))
     }
 
-    fn json<T: serde::de::DeserializeOwned>(&mut self, what: &'static str) -> std::result::Result<T, DecodeError> {
+    pub(crate) fn json<T: serde::de::DeserializeOwned>(
+        &mut self,
+        what: &'static str,
+    ) -> std::result::Result<T, DecodeError> {
         let s = self.str(what)?;
         serde_json::from_str(s).map_err(|e| DecodeError::Malformed(format!("{what}: {e}")))
     }
 
-    fn tensor(&mut self, what: &'static str) -> std::result::Result<WireTensor<'a>, DecodeError> {
+    pub(crate) fn tensor(&mut self, what: &'static str) -> std::result::Result<WireTensor<'a>, DecodeError> {
         let code = self.u8(what)?;
         let dtype = DType::from_code(code as u32)
             .map_err(|_| DecodeError::Malformed(format!("{what} has dtype code {code} (0=u8, 1=f32, 2=i64)")))?;

@@ -1,0 +1,336 @@
+//! Rollout workers (`wmrun worker`) and their learner (`run.workers.count`), as separate
+//! processes on loopback: two workers train `ppo-latent` on `reach` as well as one process
+//! does at the same budget, a worker killed mid-run is replaced without losing the run, and a
+//! worker without a learner, or one too many, gets a clear error. Every test has its own
+//! ports; every child is killed when its test ends.
+
+#![cfg(feature = "zenoh")]
+
+mod common;
+
+use common::wmrun;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A child killed when dropped; its stderr goes to a file shown on failure.
+struct Proc {
+    child: Child,
+    log: PathBuf,
+    what: String,
+}
+
+impl Proc {
+    fn spawn(mut cmd: Command, log: PathBuf, what: &str) -> Proc {
+        let f = std::fs::File::create(&log).unwrap();
+        let child = cmd
+            .stdout(Stdio::null())
+            .stderr(f)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {what}: {e}"));
+        Proc {
+            child,
+            log,
+            what: what.into(),
+        }
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Waits for the process to end successfully within `timeout`.
+    fn wait_ok(&mut self, timeout: Duration) {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                assert!(st.success(), "{} failed ({st}):\n{}", self.what, self.log());
+                return;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{} did not finish within {timeout:?}:\n{}",
+                self.what,
+                self.log()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// Waits for `needle` in the log.
+    fn wait_log(&self, needle: &str, timeout: Duration) {
+        let deadline = Instant::now() + timeout;
+        while !self.log().contains(needle) {
+            assert!(
+                Instant::now() < deadline,
+                "{} logged no `{needle}` within {timeout:?}:\n{}",
+                self.what,
+                self.log()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+const TRAIN: &[&str] = &[
+    "--env",
+    "reach",
+    "--policy",
+    "ppo-latent",
+    "--set",
+    "run.total_steps=40960",
+    "--set",
+    "run.progress=false",
+    "--set",
+    "policy.learning_rate=0.001",
+    "--set",
+    "policy.num_minibatches=4",
+    "--set",
+    "policy.update_epochs=4",
+];
+
+fn train_cmd(out: &Path, name: &str, extra: &[String]) -> Command {
+    let mut c = wmrun();
+    c.arg("train").args(TRAIN);
+    for s in [
+        format!("run.out_dir={:?}", out.to_str().unwrap()),
+        format!("run.name={name:?}"),
+    ] {
+        c.args(["--set", &s]);
+    }
+    c.args(extra);
+    c
+}
+
+fn learner_sets(port: u16, extra: &[&str]) -> Vec<String> {
+    let mut v = vec![
+        "--set".to_string(),
+        "run.workers.count=2".into(),
+        "--set".into(),
+        format!("run.workers.listen=[\"tcp/127.0.0.1:{port}\"]"),
+        "--set".into(),
+        format!("run.workers.name=\"t{port}\""),
+    ];
+    for e in extra {
+        v.push("--set".into());
+        v.push(e.to_string());
+    }
+    v
+}
+
+fn worker(dir: &Path, port: u16, tag: &str) -> Proc {
+    let mut c = wmrun();
+    c.args([
+        "worker",
+        "--learner",
+        &format!("t{port}"),
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--progress",
+        "false",
+        "--timeout",
+        "120",
+    ]);
+    Proc::spawn(c, dir.join(format!("worker-{tag}.log")), &format!("worker {tag}"))
+}
+
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn last_return(dir: &Path) -> f64 {
+    metrics(dir).last().unwrap()["return_mean"].as_f64().unwrap()
+}
+
+/// The same budget in one process and over two workers: both learn `reach` (a random policy
+/// scores about 0.2, the threshold is 1.5), the returns agree within noise, every iteration
+/// got both rollouts, the workers played the same number of env steps, and a second run over
+/// workers repeats the first exactly.
+#[test]
+fn two_workers_train_as_well_as_one_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path();
+    let mut single = Proc::spawn(train_cmd(out, "single", &[]), out.join("single.log"), "the single run");
+    single.wait_ok(Duration::from_secs(600));
+
+    let port = 17450;
+    let distributed = |name: &str| {
+        let mut learner = Proc::spawn(
+            train_cmd(out, name, &learner_sets(port, &[])),
+            out.join(format!("{name}.log")),
+            "the learner",
+        );
+        let mut w0 = worker(out, port, &format!("{name}-0"));
+        let mut w1 = worker(out, port, &format!("{name}-1"));
+        learner.wait_ok(Duration::from_secs(600));
+        w0.wait_ok(Duration::from_secs(30));
+        w1.wait_ok(Duration::from_secs(30));
+        (learner.log(), w0.log())
+    };
+    let (log, w0_log) = distributed("dist");
+    // Rollouts are merged in worker order and every draw is seeded: a second run is the same.
+    distributed("again");
+    let strip = |mut v: Vec<serde_json::Value>| {
+        for m in &mut v {
+            m.as_object_mut()
+                .unwrap()
+                .retain(|k, _| !k.starts_with("time/") && k != "wall_time_s" && k != "steps_per_sec");
+        }
+        v
+    };
+    assert_eq!(
+        strip(metrics(&out.join("dist"))),
+        strip(metrics(&out.join("again"))),
+        "two runs over workers with one seed differ"
+    );
+
+    let (s, d) = (out.join("single"), out.join("dist"));
+    let (ms, md) = (metrics(&s), metrics(&d));
+    assert_eq!(ms.len(), md.len(), "iterations");
+    for m in &md {
+        assert_eq!(m["workers/rollouts"], 2.0, "{m}");
+        assert_eq!(m["workers/stale"], 0.0, "{m}");
+    }
+    assert_eq!(ms.last().unwrap()["env_steps"], md.last().unwrap()["env_steps"]);
+    let (rs, rd) = (last_return(&s), last_return(&d));
+    eprintln!("mean return: one process {rs:.3}, two workers {rd:.3}");
+    assert!(rs >= 1.5, "the single run reached {rs}");
+    assert!(rd >= 1.5, "the run over two workers reached {rd}, the single run {rs}");
+    assert!(
+        (rs - rd).abs() <= 0.3,
+        "single {rs} vs workers {rd}: more than noise apart"
+    );
+    assert!(
+        log.contains("joined as index 0") && log.contains("joined as index 1"),
+        "{log}"
+    );
+    assert!(w0_log.contains("the run is finished"), "{w0_log}");
+}
+
+/// A worker killed with SIGKILL mid-run frees its index; the learner learns from the other
+/// worker's rollouts meanwhile (logged as missing), a new worker takes the index, and the
+/// run ends normally.
+#[test]
+fn a_killed_worker_is_replaced() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path();
+    let port = 17452;
+    let mut learner = Proc::spawn(
+        train_cmd(
+            out,
+            "dist",
+            &learner_sets(port, &["run.workers.timeout_s=2", "run.total_steps=20480"]),
+        ),
+        out.join("learner.log"),
+        "the learner",
+    );
+    let mut w0 = worker(out, port, "0");
+    let mut w1 = worker(out, port, "1");
+    learner.wait_log("joined as index 1", Duration::from_secs(60));
+    // Let a few iterations pass, then kill worker 1 in the middle of whatever it does.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !out.join("dist/metrics.jsonl").exists()
+        || std::fs::read_to_string(out.join("dist/metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+            < 3
+    {
+        assert!(Instant::now() < deadline, "no iterations:\n{}", learner.log());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    w1.kill();
+    learner.wait_log("is gone; its index is free", Duration::from_secs(30));
+    learner.wait_log("learning from the 1 that came", Duration::from_secs(60));
+    let mut w2 = worker(out, port, "2");
+    learner.wait_ok(Duration::from_secs(600));
+    w0.wait_ok(Duration::from_secs(30));
+    w2.wait_ok(Duration::from_secs(30));
+    let m = metrics(&out.join("dist"));
+    assert_eq!(m.len(), 20480usize.div_ceil(4 * 128), "every iteration ran");
+    assert!(
+        m.iter().any(|x| x["workers/rollouts"] == 1.0),
+        "some iteration learned from one worker"
+    );
+    assert_eq!(m.last().unwrap()["workers/rollouts"], 2.0, "the new worker took over");
+    assert!(w2.log().contains("worker 1 of 2"), "{}", w2.log());
+}
+
+/// A worker with no learner says so within its timeout; a third worker for a learner of two
+/// is refused, naming the limit.
+#[test]
+fn worker_errors_name_the_cause() {
+    let out = wmrun()
+        .args([
+            "worker",
+            "--connect",
+            "tcp/127.0.0.1:17459",
+            "--timeout",
+            "2",
+            "--progress",
+            "false",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("no learner `wmrun` answered within 2 s"), "{err}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let port = 17454;
+    let _learner = Proc::spawn(
+        train_cmd(dir.path(), "dist", &learner_sets(port, &[])),
+        dir.path().join("learner.log"),
+        "the learner",
+    );
+    let _w0 = worker(dir.path(), port, "0");
+    let _w1 = worker(dir.path(), port, "1");
+    _learner.wait_log("joined as index 1", Duration::from_secs(60));
+    let out = wmrun()
+        .args([
+            "worker",
+            "--learner",
+            &format!("t{port}"),
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--timeout",
+            "20",
+            "--progress",
+            "false",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("has its 2 workers already"), "{err}");
+}
+
+/// A learner whose envs do not split evenly over its workers says so before it starts.
+#[test]
+fn uneven_workers_are_a_config_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = train_cmd(dir.path(), "x", &learner_sets(17456, &["run.workers.count=3"]))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("run.workers.count") && err.contains("num_envs = 4"),
+        "{err}"
+    );
+}
