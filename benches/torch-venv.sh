@@ -2,7 +2,8 @@
 # Makes the benchmark-only PyTorch venv target/torch-venv from benches/requirements-torch.txt,
 # and remakes it when that file changes (the hash it was made from is kept in
 # target/torch-venv/.requirements.sha256, as .ci/test does for .venv). Does nothing when it is
-# up to date. Prints the venv's python path on the last line. Never run by the test command.
+# up to date. Prints the venv's python path on the last line. The test command runs it too (for
+# stable-baselines3's check_env test).
 # WMRUN_BASE_PYTHON picks the base interpreter (default python3).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -206,6 +206,11 @@ struct CheckArgs {
 }
 
 fn main() -> ExitCode {
+    // SAFETY: the first thing main does, before any thread starts.
+    #[cfg(feature = "zenoh")]
+    unsafe {
+        wm_env_zenoh::net::use_runtime_default()
+    };
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,

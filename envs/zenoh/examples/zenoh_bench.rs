@@ -165,6 +165,9 @@ fn remote(ports: &[u16], pattern: &str, topics: bool) -> Box<dyn Env> {
 }
 
 fn main() {
+    // The runtime the `wmrun` binary uses (its child processes inherit it).
+    // SAFETY: the first thing main does, before any thread starts.
+    unsafe { wm_env_zenoh::net::use_runtime_default() };
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some("serve") {
         let env = arg(&args, "--env").unwrap();

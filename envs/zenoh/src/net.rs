@@ -133,6 +133,25 @@ pub fn matches(pattern: &str, name: &str) -> bool {
     true
 }
 
+/// The zenoh runtime wmrun's processes use unless `ZENOH_RUNTIME` says otherwise: every
+/// task handed over to one application runtime of one worker thread. On a 2-core machine this
+/// halves a lockstep round trip (fewer threads taking turns: docs/RESULTS.md, "Simulators over
+/// zenoh"). zenoh reads it once, when its first session opens.
+pub const RUNTIME_DEFAULT: &str =
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))";
+
+/// Sets `ZENOH_RUNTIME` to [`RUNTIME_DEFAULT`] unless it is set already.
+///
+/// # Safety
+/// Changes the process environment: call it first thing in `main`, before any other thread
+/// starts (the `wmrun` binary and the benchmarks do).
+pub unsafe fn use_runtime_default() {
+    if std::env::var_os("ZENOH_RUNTIME").is_none() {
+        // SAFETY: the caller guarantees no other thread runs yet.
+        unsafe { std::env::set_var("ZENOH_RUNTIME", RUNTIME_DEFAULT) };
+    }
+}
+
 /// How to reach the zenoh network.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct NetConfig {
