@@ -334,3 +334,50 @@ fn uneven_workers_are_a_config_error() {
         "{err}"
     );
 }
+
+/// The paper's loop over workers with a real world model: its 22 MB checkpoint goes to the
+/// workers (large messages must not stall zenoh's one runtime thread), they send frames back
+/// every iteration, and the learner trains the world model and imagines from them.
+#[test]
+fn the_world_model_loop_runs_over_workers() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path();
+    let port = 17458;
+    let mut c = wmrun();
+    c.args([
+        "train",
+        "--env",
+        "reach",
+        "--policy",
+        "ppo-latent",
+        "--world-model",
+        "vae-mdnrnn",
+    ]);
+    for s in [
+        "env.observation=\"pixels\"".to_string(),
+        "env.pixel_size=64".into(),
+        "run.total_steps=1024".into(),
+        "run.progress=false".into(),
+        "run.pretrain_episodes=2".into(),
+        "run.world_model_every=1".into(),
+        "run.imagination=true".into(),
+        format!("run.out_dir={:?}", out.to_str().unwrap()),
+        "run.name=\"wm\"".into(),
+    ] {
+        c.args(["--set", &s]);
+    }
+    c.args(learner_sets(port, &[]));
+    let mut learner = Proc::spawn(c, out.join("learner.log"), "the learner");
+    let mut w0 = worker(out, port, "0");
+    let mut w1 = worker(out, port, "1");
+    learner.wait_ok(Duration::from_secs(600));
+    w0.wait_ok(Duration::from_secs(30));
+    w1.wait_ok(Duration::from_secs(30));
+    let m = metrics(&out.join("wm"));
+    assert_eq!(m.len(), 2);
+    for x in &m {
+        assert_eq!(x["workers/rollouts"], 2.0, "{x}");
+        assert!(x["world_model/sequences"].as_f64().unwrap() > 0.0, "{x}");
+        assert!(x["imagined/updates"].as_f64().unwrap() > 0.0, "{x}");
+    }
+}

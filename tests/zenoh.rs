@@ -161,6 +161,31 @@ fn wmrun_serve_passes_wmrun_check_over_zenoh_and_refuses_a_second_agent() {
     assert!(!out.status.success() && t.contains("is busy"), "{t}");
 }
 
+/// Observations far larger than zenoh's transmit queue (512x512x3, 786 kB) go through: with
+/// one zenoh runtime thread (wmrun's default) a simulator must not wait for that thread
+/// inside it while sending a large reply.
+#[test]
+fn large_observations_cross_over_zenoh() {
+    let _sim = serve(
+        "reach",
+        "it-big",
+        17503,
+        &[
+            "--set",
+            "observation=\"pixels\"",
+            "--set",
+            "pixel_size=512",
+            "--set",
+            "max_steps=20",
+        ],
+    );
+    let mut check = wmrun();
+    check.args(["check", "zenoh:it-big", "--set", &connect_set(17503), "--steps", "60"]);
+    let out = run(check, Duration::from_secs(120));
+    let t = text(&out);
+    assert!(out.status.success() && t.contains("all checks passed"), "{t}");
+}
+
 #[test]
 fn the_python_simulator_passes_the_conformance_suite_and_rejects_bad_bytes() {
     let _sim = python_sim("it-py-check", 17502, &[]);

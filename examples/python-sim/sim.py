@@ -8,21 +8,13 @@ option) served over zenoh with the wmrun protocol (docs/PROTOCOL.md). See README
 """
 
 import argparse
-import os
 import sys
 import threading
 import time
 
 import gymnasium as gym
 import numpy as np
-
-# The zenoh runtime wmrun uses (wm_env_zenoh::net::RUNTIME_DEFAULT): one application thread,
-# which halves a round trip on a small machine. zenoh reads it when its first session opens.
-os.environ.setdefault(
-    "ZENOH_RUNTIME",
-    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))",
-)
-import zenoh  # noqa: E402
+import zenoh
 
 import wmrun_zenoh as wz
 

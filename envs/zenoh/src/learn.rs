@@ -28,7 +28,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use wm_core::{Error, Result, TensorDict};
 use zenoh::Wait;
-use zenoh::query::{ConsolidationMode, Query, QueryTarget};
+use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::sample::SampleKind;
 
 /// Magic bytes of every learner message.
@@ -367,8 +367,8 @@ struct Shared {
 }
 
 impl Shared {
-    fn handle(&mut self, op: &str, bytes: &[u8], rejections: &Rejections) -> Vec<u8> {
-        let msg = match decode(bytes) {
+    fn handle(&mut self, op: &str, decoded: std::result::Result<Msg, DecodeError>, rejections: &Rejections) -> Vec<u8> {
+        let msg = match decoded {
             Ok(m) => m,
             Err(e) => {
                 rejections.count(e.reason());
@@ -469,6 +469,8 @@ impl Shared {
 pub struct Learner {
     name: String,
     session: zenoh::Session,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    service: Option<std::thread::JoinHandle<()>>,
     shared: Arc<Mutex<Shared>>,
     rollouts: Receiver<Received>,
     rejections: Arc<Rejections>,
@@ -514,31 +516,49 @@ impl Learner {
         let rejections = Arc::new(Rejections::default());
         let zerr = |what: &str, e: zenoh::Error| Error::other(format!("learner `{name}`: cannot {what}: {e}"));
         let mut parts: Vec<Box<dyn Send + Sync>> = Vec::new();
-        let (sh, rj) = (shared.clone(), rejections.clone());
-        let prefix = format!("{}/", learn_key(name, "").trim_end_matches('/'));
+        // Requests are served on a thread of the learner's own, not in a zenoh callback:
+        // replies (weights) and requests (rollouts) are large, and with one zenoh runtime
+        // thread (`net::RUNTIME_DEFAULT`) a callback that waits for a large reply to go out
+        // would wait for itself.
         let queryable = session
             .declare_queryable(learn_key(name, "*"))
-            .callback(move |query: Query| {
-                let op = query
-                    .key_expr()
-                    .as_str()
-                    .strip_prefix(prefix.as_str())
-                    .unwrap_or("")
-                    .to_string();
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let reply = match sh.lock() {
-                    Ok(mut s) => s.handle(&op, &bytes, &rj),
-                    Err(_) => encode(&Msg::Stop {
-                        message: "the learner failed".into(),
-                    }),
-                };
-                if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
-                    log(format!("learner: cannot send a reply: {e}"));
-                }
-            })
             .wait()
             .map_err(|e| zerr("declare its queryable", e))?;
-        parts.push(Box::new(queryable));
+        let (sh, rj) = (shared.clone(), rejections.clone());
+        let prefix = format!("{}/", learn_key(name, "").trim_end_matches('/'));
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let stopping = stop.clone();
+        let service = std::thread::Builder::new()
+            .name("wmrun-learner".into())
+            .spawn(move || {
+                while !stopping.load(std::sync::atomic::Ordering::Relaxed) {
+                    let query = match queryable.recv_timeout(Duration::from_millis(100)) {
+                        Ok(Some(q)) => q,
+                        Ok(None) => continue,
+                        Err(_) => break,
+                    };
+                    let op = query
+                        .key_expr()
+                        .as_str()
+                        .strip_prefix(prefix.as_str())
+                        .unwrap_or("")
+                        .to_string();
+                    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                    // Decoded before taking the lock: a rollout is large.
+                    let decoded = decode(&bytes);
+                    drop(bytes);
+                    let reply = match sh.lock() {
+                        Ok(mut s) => s.handle(&op, decoded, &rj),
+                        Err(_) => encode(&Msg::Stop {
+                            message: "the learner failed".into(),
+                        }),
+                    };
+                    if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+                        log(format!("learner: cannot send a reply: {e}"));
+                    }
+                }
+            })
+            .map_err(|e| Error::other(format!("learner `{name}`: cannot start its thread: {e}")))?;
         let sh = shared.clone();
         let watch = session
             .liveliness()
@@ -577,6 +597,8 @@ impl Learner {
         Ok(Learner {
             name: name.to_string(),
             session,
+            stop,
+            service: Some(service),
             shared,
             rollouts: rx,
             rejections,
@@ -719,6 +741,10 @@ impl Learner {
 impl Drop for Learner {
     fn drop(&mut self) {
         self.stop("the learner stopped");
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.service.take() {
+            let _ = t.join();
+        }
     }
 }
 

@@ -111,6 +111,12 @@ impl std::fmt::Debug for Server {
     }
 }
 
+/// Replies larger than this are sent from a thread of their own rather than the zenoh thread
+/// that delivered the request: with one zenoh runtime thread (`net::RUNTIME_DEFAULT`) a reply
+/// that does not fit the transmit queue at once would wait for the very thread it blocks.
+/// CarRacing's 96x96x3 frames (27.7 kB) stay inline.
+const INLINE_REPLY_BYTES: usize = 48 << 10;
+
 fn error_reply(seq: u64, agent: u64, code: ErrorCode, message: String) -> Vec<u8> {
     encode(seq, agent, &Body::Error { code, message })
 }
@@ -388,7 +394,13 @@ impl Server {
                         )
                     }
                 };
-                if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+                if reply.len() > INLINE_REPLY_BYTES {
+                    std::thread::spawn(move || {
+                        if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+                            log(format!("cannot send a reply: {e}"));
+                        }
+                    });
+                } else if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
                     log(format!("cannot send a reply: {e}"));
                 }
             })
@@ -428,6 +440,20 @@ impl Server {
                     };
                     if agent == 0 {
                         // Too short to say who sent it: nobody to answer (handle counted it).
+                        return;
+                    }
+                    if reply.len() > INLINE_REPLY_BYTES {
+                        let (session, key) = (replier.clone(), answer_key(&name, agent));
+                        std::thread::spawn(move || {
+                            let sent = session
+                                .put(key, reply)
+                                .congestion_control(zenoh::qos::CongestionControl::Block)
+                                .express(true)
+                                .wait();
+                            if let Err(e) = sent {
+                                log(format!("cannot send a reply: {e}"));
+                            }
+                        });
                         return;
                     }
                     let Ok(mut pubs) = publishers.lock() else { return };
