@@ -169,7 +169,7 @@ fn large_observations_cross_over_zenoh() {
     let _sim = serve(
         "reach",
         "it-big",
-        17503,
+        17505,
         &[
             "--set",
             "observation=\"pixels\"",
@@ -180,7 +180,7 @@ fn large_observations_cross_over_zenoh() {
         ],
     );
     let mut check = wmrun();
-    check.args(["check", "zenoh:it-big", "--set", &connect_set(17503), "--steps", "60"]);
+    check.args(["check", "zenoh:it-big", "--set", &connect_set(17505), "--steps", "60"]);
     let out = run(check, Duration::from_secs(120));
     let t = text(&out);
     assert!(out.status.success() && t.contains("all checks passed"), "{t}");
