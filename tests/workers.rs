@@ -268,7 +268,18 @@ fn a_killed_worker_is_replaced() {
         "some iteration learned from one worker"
     );
     assert_eq!(m.last().unwrap()["workers/rollouts"], 2.0, "the new worker took over");
-    assert!(w2.log().contains("worker 1 of 2"), "{}", w2.log());
+    // The new worker took the index of the killed one (either could have joined first).
+    let log = learner.log();
+    let freed = log
+        .split("(index ")
+        .nth(1)
+        .and_then(|r| r.split(')').next())
+        .unwrap_or_else(|| panic!("no freed index in:\n{log}"));
+    assert!(
+        w2.log().contains(&format!("worker {freed} of 2")),
+        "{}\n{log}",
+        w2.log()
+    );
 }
 
 /// A worker with no learner says so within its timeout; a third worker for a learner of two
