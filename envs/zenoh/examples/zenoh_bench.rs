@@ -5,6 +5,10 @@
 //! cargo run --release -p wm-env-zenoh --example zenoh_bench -- --sims 1,2,4 --steps 20000
 //! ```
 //!
+//! `--envs echo` or `--envs carracing` measures one env only; `--modes` picks among `queries`,
+//! `topics` (paired topics, the default `spin_us`) and `sleep` (paired topics, `spin_us = 0`:
+//! the env thread sleeps at once while it waits), all three by default.
+//!
 //! Each simulator is a separate process (this program with `serve`), listening on its own
 //! loopback port. Two envs are measured: `carracing` (wmrun's CarRacing, pixels) and `echo`, a
 //! do-nothing env with the same spaces, whose step time over zenoh is the protocol's own cost.
@@ -153,12 +157,26 @@ fn percentile(sorted: &[Duration], p: f64) -> f64 {
     sorted[i].as_secs_f64() * 1e6
 }
 
-fn remote(ports: &[u16], pattern: &str, topics: bool) -> Box<dyn Env> {
+fn connect(ports: &[u16]) -> Vec<String> {
+    ports.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect()
+}
+
+/// The network settings of [`remote`]'s envs (so the shared agent can be found).
+fn net(ports: &[u16]) -> wm_env_zenoh::NetConfig {
+    ZenohEnvConfig {
+        connect: Some(connect(ports)),
+        ..Default::default()
+    }
+    .net()
+}
+
+fn remote(ports: &[u16], pattern: &str, topics: bool, spin_us: u64) -> Box<dyn Env> {
     let cfg = ZenohEnvConfig {
         id: pattern.into(),
-        connect: Some(ports.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect()),
+        connect: Some(connect(ports)),
         timeout: 10.0,
         topics,
+        spin_us,
         ..Default::default()
     };
     Box::new(RemoteEnv::new(cfg).unwrap())
@@ -189,7 +207,9 @@ fn main() {
         "{:<10} {:<34} {:>11} {:>10} {:>9} {:>9}",
         "env", "configuration", "steps/s", "us/step", "p50 us", "p99 us"
     );
-    for env in ["echo", "carracing"] {
+    let envs: Vec<&str> = arg(&args, "--envs").map_or(vec!["echo", "carracing"], |s| s.split(',').collect());
+    let modes: Vec<&str> = arg(&args, "--modes").map_or(vec!["queries", "topics", "sleep"], |s| s.split(',').collect());
+    for &env in &envs {
         let mut t = run_one(make(env), steps);
         let local_us = t.iter().sum::<Duration>().as_secs_f64() * 1e6 / steps as f64;
         t.sort();
@@ -207,8 +227,20 @@ fn main() {
         let ports: Vec<u16> = (0..max as u16).map(|i| base_port + i).collect();
         let pattern = format!("bench-{env}-*");
         // Queries for every request (as before paired topics), then paired topics.
-        for (what, topics) in [("zenoh, 1 sim, queries", false), ("zenoh, 1 sim, paired topics", true)] {
-            let mut t = run_one(remote(&ports[..1], &format!("bench-{env}-0"), topics), steps);
+        let default_spin = ZenohEnvConfig::default().spin_us;
+        for (_, what, topics, spin) in [
+            ("queries", "zenoh, 1 sim, queries", false, default_spin),
+            ("topics", "zenoh, 1 sim, paired topics", true, default_spin),
+            ("sleep", "zenoh, 1 sim, topics, spin_us = 0", true, 0),
+        ]
+        .into_iter()
+        .filter(|(mode, ..)| modes.contains(mode))
+        {
+            let r = remote(&ports[..1], &format!("bench-{env}-0"), topics, spin);
+            let agent = wm_env_zenoh::Agent::shared(&net(&ports[..1])).unwrap();
+            let before = agent.topic_requests();
+            let mut t = run_one(r, steps);
+            let on_topics = agent.topic_requests() - before;
             let zenoh_us = t.iter().sum::<Duration>().as_secs_f64() * 1e6 / steps as f64;
             t.sort();
             row(what, 1e6 / zenoh_us, Some((percentile(&t, 0.5), percentile(&t, 0.99))));
@@ -218,14 +250,21 @@ fn main() {
                 "",
                 zenoh_us - local_us
             );
+            // What the row measured: requests that went as publications on paired topics.
+            println!("{env:<10}   {on_topics} of {steps} steps on paired topics");
         }
         for &n in sims.iter().filter(|&&n| n > 1) {
             let local: Vec<Box<dyn Env>> = (0..n).map(|_| make(env)).collect();
             let sps = run_vec(local, n.min(cores), steps);
             row(&format!("in-process, {n} envs, {} threads", n.min(cores)), sps, None);
-            let envs: Vec<Box<dyn Env>> = (0..n).map(|_| remote(&ports[..n], &pattern, true)).collect();
-            let sps = run_vec(envs, n, steps);
-            row(&format!("zenoh, {n} sims (vector env)"), sps, None);
+            for spin in [default_spin, 0]
+                .into_iter()
+                .filter(|&s| s > 0 || modes.contains(&"sleep"))
+            {
+                let envs: Vec<Box<dyn Env>> = (0..n).map(|_| remote(&ports[..n], &pattern, true, spin)).collect();
+                let sps = run_vec(envs, n, steps);
+                row(&format!("zenoh, {n} sims (vector env), spin_us {spin}"), sps, None);
+            }
         }
     }
 }

@@ -20,7 +20,7 @@
 //! so any plugin works; the world model's files travel only when the worker does not have
 //! that world-model version yet.
 
-use crate::net::{NAMESPACE, NetConfig, log};
+use crate::net::{NAMESPACE, NetConfig, log, query_parts};
 use crate::protocol::{DecodeError, Limits, Reader, Reason, Rejections, WireTensor, put_str, put_tensor};
 use std::collections::VecDeque;
 use std::sync::mpsc::{Receiver, Sender, channel};
@@ -537,13 +537,7 @@ impl Learner {
                         Ok(None) => continue,
                         Err(_) => break,
                     };
-                    let op = query
-                        .key_expr()
-                        .as_str()
-                        .strip_prefix(prefix.as_str())
-                        .unwrap_or("")
-                        .to_string();
-                    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                    let (op, bytes) = query_parts(&query, &prefix);
                     // Decoded before taking the lock: a rollout is large.
                     let decoded = decode(&bytes);
                     drop(bytes);

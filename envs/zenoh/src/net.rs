@@ -231,6 +231,14 @@ impl NetConfig {
     }
 }
 
+/// A query's request kind (the rest of its key after `prefix`, empty when the key does not
+/// start with it) and its payload's bytes (empty without a payload).
+pub fn query_parts(query: &zenoh::query::Query, prefix: &str) -> (String, Vec<u8>) {
+    let op = query.key_expr().as_str().strip_prefix(prefix).unwrap_or("").to_string();
+    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    (op, bytes)
+}
+
 /// Prints a log line of the zenoh plugin on stderr.
 pub fn log(msg: impl AsRef<str>) {
     eprintln!("[wmrun zenoh] {}", msg.as_ref());
@@ -340,6 +348,37 @@ impl Link {
             self.matched.insert(op);
         }
         yes
+    }
+}
+
+/// Calls `poll` until it gives something, `spin` has passed or `deadline` has come, yielding
+/// the core to any other runnable thread between calls; `None` when it gave nothing.
+fn poll_for<R>(spin: Duration, deadline: Instant, mut poll: impl FnMut() -> Option<R>) -> Option<R> {
+    if spin.is_zero() {
+        return None;
+    }
+    let end = (Instant::now() + spin).min(deadline);
+    loop {
+        if let Some(r) = poll() {
+            return Some(r);
+        }
+        if Instant::now() >= end {
+            return None;
+        }
+        std::thread::yield_now();
+    }
+}
+
+/// What a query's reply channel gave: `Ok(None)` is the deadline passing, an error the query
+/// ending without a reply.
+fn next_reply(r: zenoh::Result<Option<zenoh::query::Reply>>) -> Next {
+    match r {
+        Ok(Some(r)) => match r.result() {
+            Ok(s) => Next::Bytes(s.payload().to_bytes().into_owned()),
+            Err(e) => Next::ZenohError(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+        },
+        Ok(None) => Next::Timeout,
+        Err(_) => Next::Ended("it is not running, or unreachable".into()),
     }
 }
 
@@ -532,7 +571,7 @@ impl Agent {
         limits: Limits,
         on_reply: impl FnOnce(Message<'_>) -> Result<T>,
     ) -> std::result::Result<T, RequestError> {
-        self.request_via(sim, body, want, timeout, limits, false, on_reply)
+        self.request_via(sim, body, want, timeout, limits, false, Duration::ZERO, on_reply)
     }
 
     /// Declares the paired topics to `sim` (this agent's answer subscriber, the simulator's
@@ -562,7 +601,9 @@ impl Agent {
 
     /// [`Agent::request`], on paired topics when `topics` (the simulator takes them) and the
     /// request is a `step` or `render`; any other request, or topics not matched yet, use a
-    /// query. Paired topics notice a simulator gone through its liveliness token.
+    /// query. Paired topics notice a simulator gone through its liveliness token. Each reply
+    /// is first waited for by polling for up to `spin` (yielding the core between polls), then
+    /// by sleeping ([`crate::ZenohEnvConfig::spin_us`] says why).
     #[allow(clippy::too_many_arguments)]
     pub fn request_via<T>(
         &self,
@@ -572,6 +613,7 @@ impl Agent {
         timeout: Duration,
         limits: Limits,
         topics: bool,
+        spin: Duration,
         on_reply: impl FnOnce(Message<'_>) -> Result<T>,
     ) -> std::result::Result<T, RequestError> {
         let op = body.kind().op().expect("a request kind");
@@ -599,13 +641,25 @@ impl Agent {
                 .wait()
                 .map_err(|e| RequestError::Lost(format!("cannot send the {op} request: {e}")))?;
             self.published.fetch_add(1, Ordering::Relaxed);
-            let next = || match link
-                .events
-                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
-            {
-                Ok(Event::Reply(b)) => Next::Bytes(b),
-                Ok(Event::Gone) => Next::Ended("its liveliness token went away (it stopped)".into()),
-                Err(_) => Next::Timeout,
+            let next = || {
+                let polled = poll_for(spin, deadline, || match link.events.try_recv() {
+                    Ok(e) => Some(Ok(e)),
+                    Err(std::sync::mpsc::TryRecvError::Empty) => None,
+                    Err(e) => Some(Err(e)),
+                });
+                let event = match polled {
+                    Some(Ok(e)) => Ok(e),
+                    Some(Err(_)) => Err(()),
+                    None => link
+                        .events
+                        .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+                        .map_err(|_| ()),
+                };
+                match event {
+                    Ok(Event::Reply(b)) => Next::Bytes(b),
+                    Ok(Event::Gone) => Next::Ended("its liveliness token went away (it stopped)".into()),
+                    Err(()) => Next::Timeout,
+                }
             };
             return self.replies(sim, op, seq, want, timeout, limits, next, on_reply);
         }
@@ -619,13 +673,13 @@ impl Agent {
             .timeout(timeout)
             .wait()
             .map_err(|e| RequestError::Lost(format!("cannot send the {op} request: {e}")))?;
-        let next = || match replies.recv_deadline(deadline) {
-            Ok(Some(r)) => match r.result() {
-                Ok(s) => Next::Bytes(s.payload().to_bytes().into_owned()),
-                Err(e) => Next::ZenohError(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
-            },
-            Ok(None) => Next::Timeout,
-            Err(_) => Next::Ended("it is not running, or unreachable".into()),
+        let next = || {
+            let polled = poll_for(spin, deadline, || match replies.try_recv() {
+                Ok(Some(r)) => Some(Ok(Some(r))),
+                Ok(None) => None,
+                Err(e) => Some(Err(e)),
+            });
+            next_reply(polled.unwrap_or_else(|| replies.recv_deadline(deadline)))
         };
         self.replies(sim, op, seq, want, timeout, limits, next, on_reply)
     }
@@ -736,6 +790,43 @@ mod tests {
         for bad in ["", "a b", "a/b", "a*", "a$b", "a?", "#", "@x"] {
             assert!(check_sim_name(bad).is_err(), "{bad:?}");
         }
+    }
+
+    #[test]
+    fn polling_gives_what_comes_and_gives_up_on_time() {
+        let far = Instant::now() + Duration::from_secs(60);
+        // Something that comes on the third call is returned.
+        let mut calls = 0;
+        let got = poll_for(Duration::from_secs(5), far, || {
+            calls += 1;
+            (calls == 3).then_some(calls)
+        });
+        assert_eq!(got, Some(3));
+        // Nothing comes: gives up after `spin`, having polled more than once.
+        let (t, mut calls) = (Instant::now(), 0);
+        assert_eq!(
+            poll_for(Duration::from_millis(20), far, || -> Option<()> {
+                calls += 1;
+                None
+            }),
+            None
+        );
+        assert!(t.elapsed() >= Duration::from_millis(20) && calls > 1, "{calls} calls");
+        // A deadline before the end of `spin` wins.
+        let t = Instant::now();
+        let soon = t + Duration::from_millis(10);
+        assert_eq!(poll_for(Duration::from_secs(30), soon, || -> Option<()> { None }), None);
+        assert!(t.elapsed() < Duration::from_secs(30));
+        // No spin: not polled at all.
+        let mut calls = 0;
+        assert_eq!(
+            poll_for(Duration::ZERO, far, || -> Option<()> {
+                calls += 1;
+                None
+            }),
+            None
+        );
+        assert_eq!(calls, 0);
     }
 
     #[test]

@@ -46,6 +46,14 @@ pub struct ZenohEnvConfig {
     /// Send `step` and `render` on paired topics when the simulator takes them (about half
     /// a query's round trip). Default true; false queries always.
     pub topics: bool,
+    /// Microseconds an env waits for a `step` or `render` reply by polling (and yielding its
+    /// core to any other runnable thread) before it sleeps. Default 1000; 0 sleeps at once.
+    /// After a step that took longer than this the next one sleeps at once (a slow simulator),
+    /// and a step within it turns polling back on.
+    /// Waking a sleeping thread costs tens of microseconds on virtual machines, most of the
+    /// lockstep round trip there (docs/RESULTS.md, "Simulators over zenoh"); polling keeps the
+    /// core awake for the reply, at the price of CPU time while it waits.
+    pub spin_us: u64,
 }
 
 impl Default for ZenohEnvConfig {
@@ -60,6 +68,7 @@ impl Default for ZenohEnvConfig {
             reconnect_timeout: 600.0,
             max_message_bytes: crate::protocol::DEFAULT_MAX_MESSAGE_BYTES,
             topics: true,
+            spin_us: 1000,
         }
     }
 }
@@ -88,6 +97,15 @@ impl ZenohEnvConfig {
                     format!("must be a positive number of seconds, got {v}"),
                 ));
             }
+        }
+        if self.spin_us > 1_000_000 {
+            return Err(Error::config(
+                "spin_us",
+                format!(
+                    "{} microseconds of polling per reply is more than a second; use 0 to 1000000",
+                    self.spin_us
+                ),
+            ));
         }
         if self.max_message_bytes < 1024 {
             return Err(Error::config("max_message_bytes", "must be at least 1024"));
@@ -160,6 +178,8 @@ pub struct RemoteEnv {
     closed: bool,
     /// The simulator driven now takes paired topics (and the config allows them).
     topics: bool,
+    /// How long the last `step` took (the next one polls only if it was within `spin_us`).
+    last_step: Duration,
 }
 
 impl std::fmt::Debug for RemoteEnv {
@@ -206,6 +226,7 @@ impl RemoteEnv {
             losses: 0,
             closed: false,
             topics: false,
+            last_step: Duration::ZERO,
             cfg,
         };
         let deadline = Instant::now() + secs(env.cfg.connect_timeout);
@@ -230,6 +251,14 @@ impl RemoteEnv {
     /// Replies rejected by this env's agent (shared by the envs of the agent).
     pub fn rejections(&self) -> &crate::protocol::Rejections {
         &self.agent.rejections
+    }
+
+    /// How long to poll for the next `step` or `render` reply: `spin_us`, unless the last step
+    /// took longer than that (a slow simulator: polling would only burn CPU; sleeping costs
+    /// little beside its step). A step within `spin_us` again turns polling back on.
+    fn spin(&self) -> Duration {
+        let spin = Duration::from_micros(self.cfg.spin_us);
+        if self.last_step <= spin { spin } else { Duration::ZERO }
     }
 
     fn timeout(&self) -> Duration {
@@ -454,11 +483,12 @@ impl Env for RemoteEnv {
             action: WireTensor::View(action),
         };
         let t = self.timeout();
+        let (topics, spin) = (self.topics, self.spin());
+        let started = Instant::now();
         let last = &mut self.last_obs;
-        let topics = self.topics;
         let r = self
             .agent
-            .request_via(&sim, &body, Kind::StepReply, t, self.limits, topics, |m| {
+            .request_via(&sim, &body, Kind::StepReply, t, self.limits, topics, spin, |m| {
                 let Body::StepReply {
                     reward,
                     terminated,
@@ -478,6 +508,7 @@ impl Env for RemoteEnv {
                     info,
                 })
             });
+        self.last_step = started.elapsed();
         match r {
             Ok(t) => {
                 self.steps += 1;
@@ -511,9 +542,9 @@ impl Env for RemoteEnv {
         let Some(sim) = self.sim.clone() else {
             return Err(Error::other("the simulator was lost; reset() reconnects"));
         };
-        let (t, topics) = (self.timeout(), self.topics);
+        let (t, topics, spin) = (self.timeout(), self.topics, self.spin());
         self.agent
-            .request_via(&sim, &Body::Render, Kind::Frame, t, self.limits, topics, |m| {
+            .request_via(&sim, &Body::Render, Kind::Frame, t, self.limits, topics, spin, |m| {
                 let Body::Frame { frame: f } = m.body else {
                     unreachable!("the kind was checked")
                 };
@@ -544,5 +575,69 @@ impl Env for RemoteEnv {
 impl Drop for RemoteEnv {
     fn drop(&mut self) {
         let _ = self.close();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(id: &str) -> ZenohEnvConfig {
+        ZenohEnvConfig {
+            id: id.into(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn config_is_checked_and_names_the_key() {
+        let ok = cfg("sim").resolved().unwrap();
+        assert_eq!(ok.connect, Some(vec![crate::net::DEFAULT_ENDPOINT.to_string()]));
+        assert_eq!(ok.spin_us, 1000);
+        let bad = |c: ZenohEnvConfig, key: &str| {
+            let e = c.resolved().unwrap_err().to_string();
+            assert!(e.contains(key), "{key}: {e}");
+        };
+        bad(cfg(""), "id");
+        bad(cfg("a/b"), "id");
+        bad(
+            ZenohEnvConfig {
+                timeout: 0.0,
+                ..cfg("sim")
+            },
+            "timeout",
+        );
+        bad(
+            ZenohEnvConfig {
+                reconnect_timeout: f64::NAN,
+                ..cfg("sim")
+            },
+            "reconnect_timeout",
+        );
+        bad(
+            ZenohEnvConfig {
+                spin_us: 2_000_000,
+                ..cfg("sim")
+            },
+            "spin_us",
+        );
+        bad(
+            ZenohEnvConfig {
+                max_message_bytes: 10,
+                ..cfg("sim")
+            },
+            "max_message_bytes",
+        );
+        assert!(
+            ZenohEnvConfig {
+                spin_us: 0,
+                ..cfg("sim")
+            }
+            .resolved()
+            .is_ok()
+        );
+        // A misspelt key is refused by name.
+        let e = serde_json::from_value::<ZenohEnvConfig>(serde_json::json!({"id": "sim", "spin": 5})).unwrap_err();
+        assert!(e.to_string().contains("spin"), "{e}");
     }
 }

@@ -17,7 +17,8 @@
 //! ([`Server::rejections`]); the env is always called through an [`EnvGuard`].
 
 use crate::net::{
-    NAMESPACE, NetConfig, agent_of_key, alive_key, answer_key, call_key, key, log, stream_action_key, stream_obs_key,
+    NAMESPACE, NetConfig, agent_of_key, alive_key, answer_key, call_key, key, log, query_parts, stream_action_key,
+    stream_obs_key,
 };
 use crate::protocol::{
     Body, ErrorCode, HEADER_LEN, Kind, Limits, Message, Mode, Reason, Rejections, SimInfo, VERSION, WireTensor, decode,
@@ -375,13 +376,7 @@ impl Server {
         let queryable = session
             .declare_queryable(key(&opts.name, "*"))
             .callback(move |query: Query| {
-                let op = query
-                    .key_expr()
-                    .as_str()
-                    .strip_prefix(prefix.as_str())
-                    .unwrap_or("")
-                    .to_string();
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let (op, bytes) = query_parts(&query, &prefix);
                 let reply = match st.lock() {
                     Ok(mut s) => s.handle(&op, &bytes, limits, &rj),
                     Err(_) => {
