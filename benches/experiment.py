@@ -71,6 +71,7 @@ def main():
     steps = first_reach(data["ppo-latent"], target, "env_steps")
     walls = first_reach(data["ppo-latent"], target, "wall_time_s")
     pix_steps = first_reach(data["ppo-pixels"], target, "env_steps")
+    pix_walls = first_reach(data["ppo-pixels"], target, "wall_time_s")
     lines = [
         f"# Experiment: {root}",
         "",
@@ -92,8 +93,18 @@ def main():
     )
     lines.append(
         f"| wall time (s) at that point, per seed | "
-        f"{', '.join(f'{w:.0f}' if w is not None else 'not reached' for w in walls)} | |"
+        f"{', '.join(f'{w:.0f}' if w is not None else 'not reached' for w in walls)} | "
+        f"{', '.join(f'{w:.0f}' if w is not None else '-' for w in pix_walls)} |"
     )
+    # The paper's claim in one number: ppo-latent's time to ppo-pixels' best over ppo-pixels'
+    # own (means over the seeds that got there; the paper says about 0.2).
+    got = [w for w in walls if w is not None]
+    pix_got = [w for w in pix_walls if w is not None]
+    if got and pix_got:
+        ratio = f"{np.mean(got) / np.mean(pix_got):.2f} ({len(got)} of {len(walls)} ppo-latent seeds got there)"
+    else:
+        ratio = "-"
+    lines.append(f"| wall time to ppo-pixels' mean best, ppo-latent / ppo-pixels | {ratio} | |")
     params = {p: data[p][0][-1].get("policy/parameters") for p in ("ppo-latent", "ppo-pixels")}
     lines.append(f"| policy parameters | {params['ppo-latent']:.0f} | {params['ppo-pixels']:.0f} |")
     text = "\n".join(lines) + "\n"
