@@ -257,8 +257,7 @@ impl RemoteEnv {
     /// took longer than that (a slow simulator: polling would only burn CPU; sleeping costs
     /// little beside its step). A step within `spin_us` again turns polling back on.
     fn spin(&self) -> Duration {
-        let spin = Duration::from_micros(self.cfg.spin_us);
-        if self.last_step <= spin { spin } else { Duration::ZERO }
+        spin_after(self.cfg.spin_us, self.last_step)
     }
 
     fn timeout(&self) -> Duration {
@@ -578,9 +577,29 @@ impl Drop for RemoteEnv {
     }
 }
 
+/// [`RemoteEnv`]'s polling time for a request after a step that took `last_step`.
+fn spin_after(spin_us: u64, last_step: Duration) -> Duration {
+    let spin = Duration::from_micros(spin_us);
+    if last_step <= spin { spin } else { Duration::ZERO }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn polling_stops_after_a_slow_step_and_resumes_after_a_fast_one() {
+        let us = Duration::from_micros;
+        assert_eq!(spin_after(1000, Duration::ZERO), us(1000), "the first step polls");
+        assert_eq!(spin_after(1000, us(80)), us(1000));
+        assert_eq!(spin_after(1000, us(1000)), us(1000));
+        assert_eq!(
+            spin_after(1000, us(6000)),
+            Duration::ZERO,
+            "a slow simulator: sleep at once"
+        );
+        assert_eq!(spin_after(0, Duration::ZERO), Duration::ZERO, "spin_us = 0 never polls");
+    }
 
     fn cfg(id: &str) -> ZenohEnvConfig {
         ZenohEnvConfig {
