@@ -7,6 +7,7 @@
 //! (col2im) from the small grid. The backward of each is the other's forward plus a weight
 //! GEMM.
 
+use crate::Act;
 use crate::gemm::{M, gemm};
 use crate::par::{parts, ranges, run_all, run_pull, split_by_ranges, with_scratch};
 use crate::simd::dispatch;
@@ -62,14 +63,143 @@ pub(crate) fn im2col(g: &Geom, img: &[f32], col: &mut [f32], ld: usize) {
     if g.s == 1 {
         im2col_phased(g, img, col, ld, &mut [])
     } else {
-        with_scratch([g.h * (g.w + g.s)], |[phases]| im2col_phased(g, img, col, ld, phases))
+        with_scratch([phase_len(g)], |[phases]| im2col_phased(g, img, col, ld, phases))
+    }
+}
+
+/// Values in one channel's phase planes (see [`split_phases`]).
+fn phase_len(g: &Geom) -> usize {
+    g.s * g.h * g.w.div_ceil(g.s)
+}
+
+/// Splits a `[h, w]` plane by column index modulo `s`: value `(y, m * s + q)` goes to
+/// `phases[(q * h + y) * wq + m]`, `wq = ceil(w / s)`, so that a strided run of the plane is a
+/// contiguous run of one phase.
+#[inline(always)]
+fn split_phases(plane: &[f32], h: usize, w: usize, s: usize, phases: &mut [f32]) {
+    let wq = w.div_ceil(s);
+    for (y, row) in plane.chunks_exact(w).enumerate() {
+        if s == 2 {
+            let (even, odd) = phases.split_at_mut(h * wq);
+            let (even, odd) = (&mut even[y * wq..][..wq], &mut odd[y * wq..][..wq]);
+            let pairs = row.chunks_exact(2);
+            if let [last] = pairs.remainder() {
+                even[wq - 1] = *last;
+            }
+            for ((e, o), p) in even.iter_mut().zip(odd.iter_mut()).zip(pairs) {
+                *e = p[0];
+                *o = p[1];
+            }
+        } else {
+            for q in 0..s.min(w) {
+                let dst = &mut phases[(q * h + y) * wq..][..wq];
+                for (d, v) in dst.iter_mut().zip(row[q..].iter().step_by(s)) {
+                    *d = *v;
+                }
+            }
+        }
+    }
+}
+
+/// Adds phase planes (laid out as [`split_phases`] writes them) into a `[h, w]` plane.
+#[inline(always)]
+fn merge_phases(phases: &[f32], h: usize, w: usize, s: usize, plane: &mut [f32]) {
+    let wq = w.div_ceil(s);
+    for (y, row) in plane.chunks_exact_mut(w).enumerate() {
+        if s == 2 {
+            let (even, odd) = phases.split_at(h * wq);
+            let (even, odd) = (&even[y * wq..][..wq], &odd[y * wq..][..wq]);
+            let mut pairs = row.chunks_exact_mut(2);
+            for ((p, e), o) in (&mut pairs).zip(even).zip(odd) {
+                p[0] += e;
+                p[1] += o;
+            }
+            if let [last] = pairs.into_remainder() {
+                *last += even[wq - 1];
+            }
+        } else {
+            for q in 0..s.min(w) {
+                let src = &phases[(q * h + y) * wq..][..wq];
+                for (d, v) in row[q..].iter_mut().step_by(s).zip(src) {
+                    *d += v;
+                }
+            }
+        }
+    }
+}
+
+/// `dst.copy_from_slice(src)` for the short runs of im2col (a few to a few dozen values), as
+/// fixed-size moves the compiler inlines instead of a call to `memcpy` per run.
+#[inline(always)]
+fn copy_run(dst: &mut [f32], src: &[f32]) {
+    let n = dst.len();
+    let src = &src[..n];
+    if n >= 16 {
+        let mut i = 0;
+        while i + 16 <= n {
+            dst[i..i + 16].copy_from_slice(&src[i..i + 16]);
+            i += 16;
+        }
+        if i < n {
+            // The last 16 again, overlapping what was copied: the same values.
+            dst[n - 16..].copy_from_slice(&src[n - 16..]);
+        }
+    } else if n >= 8 {
+        dst[..8].copy_from_slice(&src[..8]);
+        dst[n - 8..].copy_from_slice(&src[n - 8..]);
+    } else if n >= 4 {
+        dst[..4].copy_from_slice(&src[..4]);
+        dst[n - 4..].copy_from_slice(&src[n - 4..]);
+    } else {
+        // At most 3 values: element by element, not a `memcpy` call.
+        if n > 0 {
+            dst[0] = src[0];
+        }
+        if n > 1 {
+            dst[1] = src[1];
+        }
+        if n > 2 {
+            dst[2] = src[2];
+        }
+    }
+}
+
+/// `dst += src` for short runs, in fixed-size blocks the compiler vectorises inline.
+#[inline(always)]
+fn add_run(dst: &mut [f32], src: &[f32]) {
+    let n = dst.len();
+    let src = &src[..n];
+    let mut i = 0;
+    while i + 16 <= n {
+        let (d, s) = (&mut dst[i..i + 16], &src[i..i + 16]);
+        for j in 0..16 {
+            d[j] += s[j];
+        }
+        i += 16;
+    }
+    if i + 8 <= n {
+        let (d, s) = (&mut dst[i..i + 8], &src[i..i + 8]);
+        for j in 0..8 {
+            d[j] += s[j];
+        }
+        i += 8;
+    }
+    if i + 4 <= n {
+        let (d, s) = (&mut dst[i..i + 4], &src[i..i + 4]);
+        for j in 0..4 {
+            d[j] += s[j];
+        }
+        i += 4;
+    }
+    for j in i..n {
+        dst[j] += src[j];
     }
 }
 
 dispatch! {
-    /// [`im2col`], strided reads made contiguous: each channel's columns are first split by
-    /// their index modulo the stride (`phases`, at least `h * (w + s)` values; unused for
-    /// stride 1), so that every run of outputs copies a contiguous run of inputs.
+    /// [`im2col`], strided reads made contiguous: each channel is first split by column index
+    /// modulo the stride ([`split_phases`], into `phases`, at least [`phase_len`] values; unused
+    /// for stride 1), so that every run of outputs copies a contiguous run of inputs.
     fn im2col_phased(g: &Geom, img: &[f32], col: &mut [f32], ld: usize, phases: &mut [f32]) {
         let (k, s, p) = (g.k, g.s, g.p);
         let n = g.cols();
@@ -79,14 +209,7 @@ dispatch! {
             let src_plane: &[f32] = if s == 1 {
                 plane
             } else {
-                for (y, row) in plane.chunks_exact(g.w).enumerate() {
-                    for q in 0..s.min(g.w) {
-                        let dst = &mut phases[(q * g.h + y) * wq..][..wq];
-                        for (m, d) in dst.iter_mut().enumerate().take((g.w - q).div_ceil(s)) {
-                            *d = row[m * s + q];
-                        }
-                    }
-                }
+                split_phases(plane, g.h, g.w, s, phases);
                 phases
             };
             let rw = if s == 1 { g.w } else { wq };
@@ -107,8 +230,7 @@ dispatch! {
                         dst[xhi..].fill(0.0);
                         let x0 = xlo * s + kj - p;
                         let (q, m0) = (x0 % s, x0 / s);
-                        let src = &src_plane[(q * g.h + iy) * rw + m0..][..xhi - xlo];
-                        dst[xlo..xhi].copy_from_slice(src);
+                        copy_run(&mut dst[xlo..xhi], &src_plane[(q * g.h + iy) * rw + m0..]);
                     }
                 }
             }
@@ -116,12 +238,31 @@ dispatch! {
     }
 }
 
+/// Adds the im2col columns in `col` (laid out as [`im2col`] writes them) back into `img`.
+pub(crate) fn col2im(g: &Geom, col: &[f32], ld: usize, img: &mut [f32]) {
+    if g.s == 1 {
+        col2im_phased(g, col, ld, img, &mut [])
+    } else {
+        with_scratch([phase_len(g)], |[phases]| col2im_phased(g, col, ld, img, phases))
+    }
+}
+
 dispatch! {
-    /// Adds the im2col columns in `col` (laid out as [`im2col`] writes them) back into `img`.
-    pub(crate) fn col2im(g: &Geom, col: &[f32], ld: usize, img: &mut [f32]) {
+    /// [`col2im`], strided writes made contiguous: the runs are added into phase planes (at
+    /// least [`phase_len`] values; unused for stride 1), which are then merged into each
+    /// channel ([`merge_phases`]).
+    fn col2im_phased(g: &Geom, col: &[f32], ld: usize, img: &mut [f32], phases: &mut [f32]) {
         let (k, s, p) = (g.k, g.s, g.p);
+        let wq = g.w.div_ceil(s);
+        let rw = if s == 1 { g.w } else { wq };
         for ci in 0..g.c {
             let plane = &mut img[ci * g.h * g.w..][..g.h * g.w];
+            let acc: &mut [f32] = if s == 1 {
+                plane
+            } else {
+                phases.fill(0.0);
+                phases
+            };
             for ki in 0..k {
                 let (ylo, yhi) = valid(g.oh, g.h, ki, s, p);
                 for kj in 0..k {
@@ -131,34 +272,67 @@ dispatch! {
                     }
                     let r = (ci * k + ki) * k + kj;
                     let row = &col[r * ld..][..g.cols()];
+                    let x0 = xlo * s + kj - p;
+                    let (q, m0) = (x0 % s, x0 / s);
                     for oy in ylo..yhi {
                         let iy = oy * s + ki - p;
-                        let dst = &mut plane[iy * g.w..][..g.w];
                         let src = &row[oy * g.ow + xlo..oy * g.ow + xhi];
-                        let x0 = xlo * s + kj - p;
-                        match s {
-                            1 => {
-                                for (d, v) in dst[x0..x0 + src.len()].iter_mut().zip(src) {
-                                    *d += v;
-                                }
-                            }
-                            2 => {
-                                let dst = &mut dst[x0..x0 + 2 * src.len() - 1];
-                                for (j, v) in src.iter().enumerate() {
-                                    dst[2 * j] += v;
-                                }
-                            }
-                            _ => {
-                                for (j, v) in src.iter().enumerate() {
-                                    dst[x0 + j * s] += v;
-                                }
-                            }
-                        }
+                        add_run(&mut acc[(q * g.h + iy) * rw + m0..][..src.len()], src);
                     }
                 }
             }
+            if s != 1 {
+                merge_phases(phases, g.h, g.w, s, &mut img[ci * g.h * g.w..][..g.h * g.w]);
+            }
         }
     }
+}
+
+dispatch! {
+    /// Applies `act` to `v` in place.
+    pub(crate) fn activate(act: Act, v: &mut [f32]) {
+        match act {
+            Act::Identity => {}
+            // `if` rather than `max`, which would turn NaN into 0.
+            Act::Relu => v.iter_mut().for_each(|x| *x = if *x < 0.0 { 0.0 } else { *x }),
+            Act::Sigmoid => v.iter_mut().for_each(|x| *x = crate::simd::sigmoid(*x)),
+        }
+    }
+}
+
+dispatch! {
+    /// `dz = dy * act'` given the activation's output `y`.
+    fn act_grad(act: Act, y: &[f32], dy: &[f32], dz: &mut [f32]) {
+        let it = dz.iter_mut().zip(y.iter().zip(dy));
+        match act {
+            Act::Identity => it.for_each(|(d, (_, &g))| *d = g),
+            Act::Relu => it.for_each(|(d, (&y, &g))| *d = if y > 0.0 { g } else { 0.0 }),
+            Act::Sigmoid => it.for_each(|(d, (&y, &g))| *d = g * y * (1.0 - y)),
+        }
+    }
+}
+
+/// The gradient before an activation: `dy * act'(x)` computed from the activation's output
+/// `y` (ReLU: `dy` where `y > 0`; sigmoid: `dy * y * (1 - y)`), in parallel parts.
+pub(crate) fn act_backward(act: Act, y: &[f32], dy: &[f32]) -> Vec<f32> {
+    assert_eq!(y.len(), dy.len(), "activation output and gradient differ in size");
+    let n = dy.len();
+    let mut dz = vec![0f32; n];
+    const CHUNK: usize = 1 << 14;
+    let chunks = n.div_ceil(CHUNK);
+    let mut rest: &mut [f32] = &mut dz;
+    let mut items = Vec::new();
+    for r in ranges(chunks, parts(4 * n, chunks)) {
+        let (at, end) = (r.start * CHUNK, (r.end * CHUNK).min(n));
+        let (head, tail) = rest.split_at_mut(end - at);
+        items.push((at, head));
+        rest = tail;
+    }
+    run_all(items, |(at, dzs)| {
+        let len = dzs.len();
+        act_grad(act, &y[at..at + len], &dy[at..at + len], dzs);
+    });
+    dz
 }
 
 /// Copies `nb` samples of `[c, n]` (consecutive in `src`) into a `[c, nb * n]` block.
@@ -221,8 +395,9 @@ fn reduce(mut partials: Vec<f32>, len: usize) -> Vec<f32> {
 }
 
 /// Convolution forward: `x [b, g.c, g.h, g.w]`, `w [cout, g.c, k, k]`, `bias [cout]` to
-/// `y [b, cout, g.oh, g.ow]`.
-pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cout: usize) -> Vec<f32> {
+/// `y [b, cout, g.oh, g.ow]`, then `act`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cout: usize, act: Act) -> Vec<f32> {
     let (n, kk, img) = (g.cols(), g.rows(), g.img());
     let mut y = vec![0f32; b * cout * n];
     let rs = ranges(b, parts(2 * b * cout * n * kk, b));
@@ -247,6 +422,7 @@ pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, 
                     gemm(cout, ld, kk, tmp, ld, M::rows(w, kk), M::rows(col, ld), false, 1);
                     scatter(tmp, cout, n, nb, Some(bias), out);
                 }
+                activate(act, out);
                 n0 += nb;
             }
         });
@@ -332,8 +508,9 @@ pub(crate) fn conv2d_bwd(
 }
 
 /// Transposed convolution forward: `x [b, cin, g.oh, g.ow]`, `w [cin, g.c, k, k]`,
-/// `bias [g.c]` to `y [b, g.c, g.h, g.w]`.
-pub(crate) fn conv_t_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cin: usize) -> Vec<f32> {
+/// `bias [g.c]` to `y [b, g.c, g.h, g.w]`, then `act`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv_t_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cin: usize, act: Act) -> Vec<f32> {
     let (n, kk, img) = (g.cols(), g.rows(), g.img());
     let mut y = vec![0f32; b * img];
     let plane = g.h * g.w;
@@ -360,6 +537,7 @@ pub(crate) fn conv_t_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, 
                         p.fill(bias[co]);
                     }
                     col2im(&g, &col[j * n..], ld, out);
+                    activate(act, out);
                 }
                 n0 += nb;
             }
@@ -443,6 +621,49 @@ pub(crate) fn conv_t_bwd(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn short_runs_copy_and_add_every_length() {
+        for n in 0..70 {
+            let src: Vec<f32> = (0..n + 5).map(|i| i as f32 + 0.5).collect();
+            let mut dst = vec![-1.0f32; n + 3];
+            copy_run(&mut dst[1..n + 1], &src[2..]);
+            assert_eq!(dst[0], -1.0, "n {n}: wrote before the run");
+            assert_eq!(&dst[1..n + 1], &src[2..n + 2], "n {n}: copy");
+            assert_eq!(dst[n + 1], -1.0, "n {n}: wrote after the run");
+            add_run(&mut dst[1..n + 1], &src[..n]);
+            for j in 0..n {
+                assert_eq!(dst[1 + j], src[2 + j] + src[j], "n {n}: add at {j}");
+            }
+            assert_eq!((dst[0], dst[n + 1]), (-1.0, -1.0), "n {n}: added outside the run");
+        }
+    }
+
+    #[test]
+    fn phase_split_and_merge_invert_each_other() {
+        for s in 1usize..4 {
+            for (h, w) in [(1usize, 1usize), (3, 5), (4, 8), (7, 31), (2, 2)] {
+                let plane: Vec<f32> = (0..h * w).map(|i| i as f32).collect();
+                let mut phases = vec![f32::NAN; s * h * w.div_ceil(s)];
+                split_phases(&plane, h, w, s, &mut phases);
+                let wq = w.div_ceil(s);
+                for y in 0..h {
+                    for x in 0..w {
+                        assert_eq!(
+                            phases[((x % s) * h + y) * wq + x / s],
+                            plane[y * w + x],
+                            "s {s} {h}x{w} at {y},{x}"
+                        );
+                    }
+                }
+                let mut back = vec![1.0f32; h * w];
+                merge_phases(&phases, h, w, s, &mut back);
+                for (b, p) in back.iter().zip(&plane) {
+                    assert_eq!(*b, p + 1.0, "s {s} {h}x{w}: merge adds every value once");
+                }
+            }
+        }
+    }
 
     #[test]
     fn valid_ranges_match_a_scan() {

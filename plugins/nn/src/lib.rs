@@ -3,8 +3,9 @@
 //! The layers that dominate training the world model and the pixel policies, as candle ops
 //! with a backward, so they mix freely with candle's own ops and autograd:
 //!
-//! - [`conv2d`] and [`conv_transpose2d`] (NCHW, square kernels, bias fused): im2col / col2im
-//!   around one GEMM per block of samples, forward and backward;
+//! - [`conv2d`] and [`conv_transpose2d`] (NCHW, square kernels, bias and activation fused):
+//!   im2col / col2im around one GEMM per block of samples, forward and backward;
+//! - [`squared_error_sum`]: a reconstruction loss as one op;
 //! - [`lstm`]: the LSTM recurrence over a whole sequence as one op, with its backward through
 //!   time and per-step state resets;
 //! - [`adamw_step`] (and its parts [`grad_norm`], [`adamw_update`]): AdamW with global
@@ -113,32 +114,60 @@ fn bias_or_zeros(b: Option<&Tensor>, n: usize, like: &Tensor) -> Result<Tensor> 
     }
 }
 
-/// 2-D convolution: `x [B, C_in, H, W]`, `w [C_out, C_in, K, K]`, optional `bias [C_out]`, to
-/// `[B, C_out, (H + 2p - K) / s + 1, (W + 2p - K) / s + 1]` (PyTorch's `conv2d` with one group
-/// and no dilation).
+/// An activation fused into a layer's output ([`conv2d`], [`conv_transpose2d`]): applied as
+/// the output is written, and its derivative applied to the incoming gradient inside the op's
+/// backward, so it costs no tensor op (and no pass over memory) of its own either way.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum Act {
+    /// No activation.
+    #[default]
+    Identity,
+    /// `max(x, 0)` (NaN stays NaN).
+    Relu,
+    /// The logistic function `1 / (1 + e^-x)`.
+    Sigmoid,
+}
+
+impl Act {
+    /// Applies the activation with candle ops (the reference of the fused one).
+    pub fn apply_candle(self, t: Tensor) -> Result<Tensor> {
+        match self {
+            Act::Identity => Ok(t),
+            Act::Relu => t.relu(),
+            Act::Sigmoid => candle_nn::ops::sigmoid(&t),
+        }
+    }
+}
+
+/// 2-D convolution followed by `act`: `x [B, C_in, H, W]`, `w [C_out, C_in, K, K]`, optional
+/// `bias [C_out]`, to `[B, C_out, (H + 2p - K) / s + 1, (W + 2p - K) / s + 1]` (PyTorch's
+/// `conv2d` with one group and no dilation).
 pub fn conv2d(
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
     stride: usize,
     padding: usize,
+    act: Act,
     backend: Backend,
 ) -> Result<Tensor> {
     if backend.is_candle() || !fast_ok(x) || !fast_ok(w) || bias.is_some_and(|b| !fast_ok(b)) {
         let y = x.conv2d(w, padding, stride, 1, 1)?;
-        return match bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
-            None => Ok(y),
+        let y = match bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
+            None => y,
         };
+        return act.apply_candle(y);
     }
     let b = bias_or_zeros(bias, w.dim(0)?, w)?;
     x.contiguous()?
-        .apply_op3(&w.contiguous()?, &b.contiguous()?, ops::Conv2d { stride, padding })
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, ops::Conv2d { stride, padding, act })
 }
 
-/// 2-D transposed convolution: `x [B, C_in, H, W]`, `w [C_in, C_out, K, K]`, optional
-/// `bias [C_out]`, to `[B, C_out, (H - 1) s - 2p + K + op, (W - 1) s - 2p + K + op]`
+/// 2-D transposed convolution followed by `act`: `x [B, C_in, H, W]`, `w [C_in, C_out, K, K]`,
+/// optional `bias [C_out]`, to `[B, C_out, (H - 1) s - 2p + K + op, (W - 1) s - 2p + K + op]`
 /// (PyTorch's `conv_transpose2d` with one group and no dilation; `output_padding < stride`).
+#[allow(clippy::too_many_arguments)]
 pub fn conv_transpose2d(
     x: &Tensor,
     w: &Tensor,
@@ -146,14 +175,16 @@ pub fn conv_transpose2d(
     stride: usize,
     padding: usize,
     output_padding: usize,
+    act: Act,
     backend: Backend,
 ) -> Result<Tensor> {
     if backend.is_candle() || !fast_ok(x) || !fast_ok(w) || bias.is_some_and(|b| !fast_ok(b)) {
         let y = x.conv_transpose2d(w, padding, output_padding, stride, 1)?;
-        return match bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
-            None => Ok(y),
+        let y = match bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
+            None => y,
         };
+        return act.apply_candle(y);
     }
     let b = bias_or_zeros(bias, w.dim(1)?, w)?;
     x.contiguous()?.apply_op3(
@@ -163,8 +194,27 @@ pub fn conv_transpose2d(
             stride,
             padding,
             output_padding,
+            act,
         },
     )
+}
+
+/// `sum((y - target)^2)` over every element, as a scalar tensor (summed in f64): the
+/// reconstruction error of an autoencoder in one op, forward and backward (gradients to `y`,
+/// and to `target` when it is a variable), instead of a subtraction, a square and a sum with
+/// their three backward passes.
+pub fn squared_error_sum(y: &Tensor, target: &Tensor, backend: Backend) -> Result<Tensor> {
+    if y.dims() != target.dims() {
+        bail!(
+            "squared_error_sum: shapes {:?} and {:?} differ",
+            y.dims(),
+            target.dims()
+        )
+    }
+    if backend.is_candle() || !fast_ok(y) || !fast_ok(target) {
+        return (y - target)?.sqr()?.sum_all();
+    }
+    y.contiguous()?.apply_op2(&target.contiguous()?, ops::SquaredErrorSum)
 }
 
 /// What [`lstm`] returns.

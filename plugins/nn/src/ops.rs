@@ -1,8 +1,10 @@
 //! The candle custom ops around the kernels of [`crate::conv`].
 
-use crate::conv::{Geom, Need, conv_t_bwd, conv_t_fwd, conv2d_bwd, conv2d_fwd};
+use crate::Act;
+use crate::conv::{Geom, Need, act_backward, conv_t_bwd, conv_t_fwd, conv2d_bwd, conv2d_fwd};
+use crate::simd::dispatch;
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, bail};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor, bail};
 
 /// The `f32` values of a contiguous CPU storage.
 pub(crate) fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -34,10 +36,20 @@ fn wants(t: &Tensor) -> bool {
     t.track_op()
 }
 
-/// `conv2d(x, w) + b` with stride and padding.
+/// Calls `f` with the gradient before the activation `act`: the values of `dy` for
+/// [`Act::Identity`], else `dy * act'` computed from the op's output `res`.
+fn with_pre_act_grad<R>(act: Act, res: &Tensor, dy: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    with_values(dy, op, |dyv| match act {
+        Act::Identity => Ok(f(dyv)),
+        _ => with_values(res, op, |yv| f(&act_backward(act, yv, dyv))),
+    })?
+}
+
+/// `act(conv2d(x, w) + b)` with stride and padding.
 pub(crate) struct Conv2d {
     pub stride: usize,
     pub padding: usize,
+    pub act: Act,
 }
 
 impl Conv2d {
@@ -88,7 +100,7 @@ impl CustomOp3 for Conv2d {
             slice(s2, l2, "conv2d")?,
             slice(s3, l3, "conv2d")?,
         );
-        let y = conv2d_fwd(x, w, bias, b, g, cout);
+        let y = conv2d_fwd(x, w, bias, b, g, cout, self.act);
         Ok((CpuStorage::F32(y), Shape::from((b, cout, g.oh, g.ow))))
     }
 
@@ -97,7 +109,7 @@ impl CustomOp3 for Conv2d {
         x: &Tensor,
         w: &Tensor,
         bias: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, g, cout) = self.geom(x.shape(), w.shape())?;
@@ -106,20 +118,22 @@ impl CustomOp3 for Conv2d {
             w: wants(w),
             b: wants(bias),
         };
-        let (dx, dw, db) = with_values(x, "conv2d", |xv| {
-            with_values(w, "conv2d", |wv| {
-                with_values(dy, "conv2d", |dyv| conv2d_bwd(xv, wv, dyv, b, g, cout, need))
+        let op = "conv2d";
+        let (dx, dw, db) = with_values(x, op, |xv| {
+            with_values(w, op, |wv| {
+                with_pre_act_grad(self.act, res, dy, op, |dyv| conv2d_bwd(xv, wv, dyv, b, g, cout, need))
             })
         })???;
         Ok((tensor(dx, x)?, tensor(dw, w)?, tensor(db, bias)?))
     }
 }
 
-/// `conv_transpose2d(x, w) + b` with stride, padding and output padding.
+/// `act(conv_transpose2d(x, w) + b)` with stride, padding and output padding.
 pub(crate) struct ConvTranspose2d {
     pub stride: usize,
     pub padding: usize,
     pub output_padding: usize,
+    pub act: Act,
 }
 
 impl ConvTranspose2d {
@@ -175,7 +189,7 @@ impl CustomOp3 for ConvTranspose2d {
         }
         let op = "conv_transpose2d";
         let (x, w, bias) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
-        let y = conv_t_fwd(x, w, bias, b, g, cin);
+        let y = conv_t_fwd(x, w, bias, b, g, cin, self.act);
         Ok((CpuStorage::F32(y), Shape::from((b, g.c, g.h, g.w))))
     }
 
@@ -184,7 +198,7 @@ impl CustomOp3 for ConvTranspose2d {
         x: &Tensor,
         w: &Tensor,
         bias: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, g, cin) = self.geom(x.shape(), w.shape())?;
@@ -196,9 +210,70 @@ impl CustomOp3 for ConvTranspose2d {
         let op = "conv_transpose2d";
         let (dx, dw, db) = with_values(x, op, |xv| {
             with_values(w, op, |wv| {
-                with_values(dy, op, |dyv| conv_t_bwd(xv, wv, dyv, b, g, cin, need))
+                with_pre_act_grad(self.act, res, dy, op, |dyv| conv_t_bwd(xv, wv, dyv, b, g, cin, need))
             })
         })???;
         Ok((tensor(dx, x)?, tensor(dw, w)?, tensor(db, bias)?))
+    }
+}
+
+dispatch! {
+    /// `sum((y - t)^2)`: f32 partial sums over 16 lanes per block of 4096, added in f64.
+    fn sq_err(y: &[f32], t: &[f32]) -> f64 {
+        let mut total = 0f64;
+        for (yb, tb) in y.chunks(4096).zip(t.chunks(4096)) {
+            let mut acc = [0f32; 16];
+            let (mut yi, mut ti) = (yb.chunks_exact(16), tb.chunks_exact(16));
+            for (yc, tc) in (&mut yi).zip(&mut ti) {
+                for ((a, y), t) in acc.iter_mut().zip(yc).zip(tc) {
+                    *a += (y - t) * (y - t);
+                }
+            }
+            let tail: f32 = yi.remainder().iter().zip(ti.remainder()).map(|(y, t)| (y - t) * (y - t)).sum();
+            total += acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64;
+        }
+        total
+    }
+}
+
+dispatch! {
+    /// `d = scale * (y - t)`.
+    fn scaled_diff(y: &[f32], t: &[f32], scale: f32, d: &mut [f32]) {
+        for ((d, y), t) in d.iter_mut().zip(y).zip(t) {
+            *d = scale * (y - t);
+        }
+    }
+}
+
+/// `sum((y - target)^2)` as a scalar.
+pub(crate) struct SquaredErrorSum;
+
+impl CustomOp2 for SquaredErrorSum {
+    fn name(&self) -> &'static str {
+        "wm-nn-squared-error-sum"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = "squared_error_sum";
+        if l1.shape() != l2.shape() {
+            bail!("{op}: shapes {:?} and {:?} differ", l1.shape(), l2.shape())
+        }
+        let total = sq_err(slice(s1, l1, op)?, slice(s2, l2, op)?);
+        Ok((CpuStorage::F32(vec![total as f32]), Shape::from(())))
+    }
+
+    fn bwd(&self, y: &Tensor, t: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let op = "squared_error_sum";
+        let scale = 2.0 * g.to_scalar::<f32>()?;
+        let dy = with_values(y, op, |yv| {
+            with_values(t, op, |tv| {
+                let mut d = vec![0f32; yv.len()];
+                scaled_diff(yv, tv, scale, &mut d);
+                d
+            })
+        })??;
+        let dy = Tensor::from_vec(dy, y.shape(), y.device())?;
+        let dt = if wants(t) { Some(dy.neg()?) } else { None };
+        Ok((wants(y).then_some(dy), dt))
     }
 }

@@ -5,7 +5,7 @@
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use wm_nn::{AdamWConfig, Backend};
+use wm_nn::{Act, AdamWConfig, Backend};
 
 fn randn(rng: &mut ChaCha8Rng, shape: &[usize]) -> Tensor {
     let n: usize = shape.iter().product();
@@ -216,13 +216,14 @@ fn out_size(c: ConvCase, transposed: bool) -> (usize, usize) {
     (f(c.h), f(c.w))
 }
 
-/// Output and gradients of one conv layer through `wm_nn` with `backend`, with `x`, `w` and
-/// `b` all variables (or `x` a constant). The gradients are an error where candle's own
+/// Output and gradients of one conv layer (then `act`) through `wm_nn` with `backend`, with
+/// `x`, `w` and `b` all variables (or `x` a constant). The gradients are an error where candle's own
 /// backward fails (its conv2d backward assumes the same output padding along both axes).
 #[allow(clippy::type_complexity)]
 fn conv_run(
     c: ConvCase,
     transposed: bool,
+    act: Act,
     backend: Backend,
     x_grad: bool,
     seed: u64,
@@ -235,9 +236,9 @@ fn conv_run(
     );
     let xin = if x_grad { xv.as_tensor().clone() } else { x.clone() };
     let y = if transposed {
-        wm_nn::conv_transpose2d(&xin, &w, Some(&b), c.s, c.p, c.op, backend)
+        wm_nn::conv_transpose2d(&xin, &w, Some(&b), c.s, c.p, c.op, act, backend)
     } else {
-        wm_nn::conv2d(&xin, &w, Some(&b), c.s, c.p, backend)
+        wm_nn::conv2d(&xin, &w, Some(&b), c.s, c.p, act, backend)
     }
     .unwrap();
     let grads = (&y * &r).unwrap().sum_all().unwrap().backward().map(|grads| {
@@ -254,8 +255,8 @@ fn conv_run(
     (y, grads)
 }
 
-/// A direct-loop reference in f64: `(y, dx, dw, db)` of `loss = sum(y * r)`.
-fn conv_naive(c: ConvCase, transposed: bool, seed: u64) -> [Tensor; 4] {
+/// A direct-loop reference in f64: `(y, dx, dw, db)` of `loss = sum(act(conv(x)) * r)`.
+fn conv_naive(c: ConvCase, transposed: bool, act: Act, seed: u64) -> [Tensor; 4] {
     let [x, w, b, r] = conv_inputs(c, transposed, seed).map(|t| values(&t));
     let (oh, ow) = out_size(c, transposed);
     let (mut y, mut dx, mut dw) = (
@@ -269,6 +270,8 @@ fn conv_naive(c: ConvCase, transposed: bool, seed: u64) -> [Tensor; 4] {
     } else {
         (oh, ow, c.h, c.w)
     };
+    // Every (x index, w index, y index) product of the layer, in order.
+    let mut taps = vec![];
     for n in 0..c.b {
         for ci in 0..c.cin {
             for co in 0..c.cout {
@@ -300,9 +303,7 @@ fn conv_naive(c: ConvCase, transposed: bool, seed: u64) -> [Tensor; 4] {
                                         ((n * c.cout + co) * oh + sy) * ow + sx,
                                     )
                                 };
-                                y[yi] += x[xi] as f64 * w[wi] as f64;
-                                dx[xi] += r[yi] as f64 * w[wi] as f64;
-                                dw[wi] += r[yi] as f64 * x[xi] as f64;
+                                taps.push((xi, wi, yi));
                             }
                         }
                     }
@@ -310,11 +311,30 @@ fn conv_naive(c: ConvCase, transposed: bool, seed: u64) -> [Tensor; 4] {
             }
         }
     }
+    for &(xi, wi, yi) in &taps {
+        y[yi] += x[xi] as f64 * w[wi] as f64;
+    }
+    // The activation and the gradient before it.
+    let mut g = vec![0f64; y.len()];
     let mut db = vec![0f64; c.cout];
     for (i, v) in y.iter_mut().enumerate() {
         let co = (i / (oh * ow)) % c.cout;
-        *v += b[co] as f64;
-        db[co] += r[i] as f64;
+        let z = *v + b[co] as f64;
+        let (a, da) = match act {
+            Act::Identity => (z, 1.0),
+            Act::Relu => (z.max(0.0), if z > 0.0 { 1.0 } else { 0.0 }),
+            Act::Sigmoid => {
+                let s = 1.0 / (1.0 + (-z).exp());
+                (s, s * (1.0 - s))
+            }
+        };
+        *v = a;
+        g[i] = r[i] as f64 * da;
+        db[co] += g[i];
+    }
+    for &(xi, wi, yi) in &taps {
+        dx[xi] += g[yi] * w[wi] as f64;
+        dw[wi] += g[yi] * x[xi] as f64;
     }
     let t = |v: Vec<f64>, shape: &[usize]| {
         Tensor::from_vec(v.into_iter().map(|v| v as f32).collect::<Vec<_>>(), shape, &Device::Cpu).unwrap()
@@ -338,23 +358,25 @@ fn check_conv(transposed: bool) {
     let cases = conv_cases(&mut rng, transposed);
     for (i, c) in cases.iter().copied().enumerate() {
         let x_grad = i % 4 != 3;
-        let (y, grads) = conv_run(c, transposed, Backend::Fast, x_grad, i as u64);
+        // Every activation on every kind of case (the cases come in no order of kind).
+        let act = [Act::Identity, Act::Relu, Act::Sigmoid][i % 3];
+        let (y, grads) = conv_run(c, transposed, act, Backend::Fast, x_grad, i as u64);
         let grads = grads.unwrap();
         // Against candle's op: the output always, the gradients where candle can compute them.
-        let (y_ref, grads_ref) = conv_run(c, transposed, Backend::Candle, x_grad, i as u64);
-        close(&format!("{c:?} y (candle)"), &y, &y_ref, 1e-4);
+        let (y_ref, grads_ref) = conv_run(c, transposed, act, Backend::Candle, x_grad, i as u64);
+        close(&format!("{c:?} {act:?} y (candle)"), &y, &y_ref, 1e-4);
         if let Ok(grads_ref) = grads_ref {
             candle_grads += 1;
             for ((name, got), (_, want)) in grads.iter().zip(&grads_ref) {
-                close(&format!("{c:?} {name} (candle)"), got, want, 1e-4);
+                close(&format!("{c:?} {act:?} {name} (candle)"), got, want, 1e-4);
             }
         }
         // Against the direct loops: everything.
-        let [yn, dxn, dwn, dbn] = conv_naive(c, transposed, i as u64);
-        close(&format!("{c:?} y (loops)"), &y, &yn, 1e-4);
+        let [yn, dxn, dwn, dbn] = conv_naive(c, transposed, act, i as u64);
+        close(&format!("{c:?} {act:?} y (loops)"), &y, &yn, 1e-4);
         let naive = if x_grad { vec![dxn, dwn, dbn] } else { vec![dwn, dbn] };
         for ((name, got), want) in grads.iter().zip(&naive) {
-            close(&format!("{c:?} {name} (loops)"), got, want, 1e-4);
+            close(&format!("{c:?} {act:?} {name} (loops)"), got, want, 1e-4);
         }
     }
     assert!(
@@ -380,11 +402,11 @@ fn conv_takes_strided_inputs_and_no_bias() {
     let x = randn(&mut rng, &[3, 9, 8, 4]).permute((0, 3, 1, 2)).unwrap();
     assert!(!x.is_contiguous());
     let w = randn(&mut rng, &[5, 4, 3, 3]);
-    let got = wm_nn::conv2d(&x, &w, None, 2, 1, Backend::Fast).unwrap();
+    let got = wm_nn::conv2d(&x, &w, None, 2, 1, Act::Identity, Backend::Fast).unwrap();
     let want = x.conv2d(&w, 1, 2, 1, 1).unwrap();
     close("strided conv2d", &got, &want, 1e-5);
     let wt = randn(&mut rng, &[4, 6, 3, 3]);
-    let got = wm_nn::conv_transpose2d(&x, &wt, None, 2, 1, 1, Backend::Fast).unwrap();
+    let got = wm_nn::conv_transpose2d(&x, &wt, None, 2, 1, 1, Act::Identity, Backend::Fast).unwrap();
     let want = x.conv_transpose2d(&wt, 1, 1, 2, 1).unwrap();
     close("strided conv_transpose2d", &got, &want, 1e-5);
 }
@@ -393,20 +415,76 @@ fn conv_takes_strided_inputs_and_no_bias() {
 fn conv_refuses_shapes_that_do_not_fit() {
     let x = Tensor::zeros((1, 3, 8, 8), DType::F32, &Device::Cpu).unwrap();
     let w = Tensor::zeros((4, 2, 3, 3), DType::F32, &Device::Cpu).unwrap();
-    let e = wm_nn::conv2d(&x, &w, None, 1, 0, Backend::Fast)
+    let e = wm_nn::conv2d(&x, &w, None, 1, 0, Act::Relu, Backend::Fast)
         .unwrap_err()
         .to_string();
     assert!(e.contains("do not fit"), "{e}");
     let w = Tensor::zeros((4, 3, 9, 9), DType::F32, &Device::Cpu).unwrap();
-    let e = wm_nn::conv2d(&x, &w, None, 1, 0, Backend::Fast)
+    let e = wm_nn::conv2d(&x, &w, None, 1, 0, Act::Relu, Backend::Fast)
         .unwrap_err()
         .to_string();
     assert!(e.contains("larger than the padded input"), "{e}");
     let w = Tensor::zeros((3, 4, 3, 3), DType::F32, &Device::Cpu).unwrap();
-    let e = wm_nn::conv_transpose2d(&x, &w, None, 2, 0, 2, Backend::Fast)
+    let e = wm_nn::conv_transpose2d(&x, &w, None, 2, 0, 2, Act::Sigmoid, Backend::Fast)
         .unwrap_err()
         .to_string();
     assert!(e.contains("smaller than the stride"), "{e}");
+}
+
+#[test]
+fn fused_relu_keeps_nan() {
+    // An activation must not hide a NaN that reached the layer (say, from an env).
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let mut v = values(&randn(&mut rng, &[2, 3, 6, 6]));
+    v[40] = f32::NAN;
+    let x = Tensor::from_vec(v, (2, 3, 6, 6), &Device::Cpu).unwrap();
+    let w = randn(&mut rng, &[4, 3, 3, 3]);
+    let y = values(&wm_nn::conv2d(&x, &w, None, 1, 0, Act::Relu, Backend::Fast).unwrap());
+    assert!(
+        y.iter().any(|v| v.is_nan()),
+        "the NaN input was hidden by the fused ReLU"
+    );
+}
+
+#[test]
+fn squared_error_sum_matches_candle() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    // Odd sizes (a tail after the 16-lane blocks) and more than one 4096-value block.
+    for shape in [vec![3usize, 5, 7], vec![2, 3, 41, 43], vec![1]] {
+        for target_grad in [false, true] {
+            let run = |backend: Backend| {
+                let mut rng = ChaCha8Rng::seed_from_u64(shape.iter().product::<usize>() as u64);
+                let y = Var::from_tensor(&randn(&mut rng, &shape)).unwrap();
+                let t = Var::from_tensor(&randn(&mut rng, &shape)).unwrap();
+                let tin = if target_grad {
+                    t.as_tensor().clone()
+                } else {
+                    t.as_tensor().detach()
+                };
+                let loss = wm_nn::squared_error_sum(y.as_tensor(), &tin, backend).unwrap();
+                assert_eq!(loss.dims(), [0usize; 0], "a scalar");
+                let g = (&loss * 0.37).unwrap().backward().unwrap();
+                let dt = g.get(&t).cloned();
+                assert_eq!(
+                    dt.is_some(),
+                    target_grad,
+                    "gradient of the target only when it is a variable"
+                );
+                (loss, g.get(&y).unwrap().clone(), dt)
+            };
+            let (l, dy, dt) = run(Backend::Fast);
+            let (lr, dyr, dtr) = run(Backend::Candle);
+            close(&format!("{shape:?} loss"), &l, &lr, 1e-5);
+            close(&format!("{shape:?} dy"), &dy, &dyr, 1e-5);
+            if let (Some(a), Some(b)) = (dt, dtr) {
+                close(&format!("{shape:?} dtarget"), &a, &b, 1e-5);
+            }
+        }
+    }
+    let a = randn(&mut rng, &[2, 3]);
+    let b = randn(&mut rng, &[3, 2]);
+    let e = wm_nn::squared_error_sum(&a, &b, Backend::Fast).unwrap_err().to_string();
+    assert!(e.contains("differ"), "{e}");
 }
 
 /// Outputs and gradients (of `sum(h * r1)`) of an LSTM over a sequence.
@@ -576,8 +654,8 @@ fn gradients_do_not_depend_on_thread_timing() {
     let w = Var::from_tensor(&randn(&mut rng, &[32, 16, 4, 4])).unwrap();
     let wt = Var::from_tensor(&randn(&mut rng, &[16, 8, 4, 4])).unwrap();
     let run = || {
-        let y = wm_nn::conv2d(&x, &w, None, 2, 0, Backend::Fast).unwrap();
-        let yt = wm_nn::conv_transpose2d(&x, &wt, None, 2, 0, 1, Backend::Fast).unwrap();
+        let y = wm_nn::conv2d(&x, &w, None, 2, 0, Act::Relu, Backend::Fast).unwrap();
+        let yt = wm_nn::conv_transpose2d(&x, &wt, None, 2, 0, 1, Act::Sigmoid, Backend::Fast).unwrap();
         let loss = (y.sqr().unwrap().sum_all().unwrap() + yt.sqr().unwrap().sum_all().unwrap()).unwrap();
         let g = loss.backward().unwrap();
         (values(g.get(&w).unwrap()), values(g.get(&wt).unwrap()))

@@ -214,10 +214,7 @@ impl Cnn {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.permute((0, 3, 1, 2)).map_err(ce)?.contiguous().map_err(ce)?;
         for c in &self.convs {
-            h = wm_nn::conv2d(&h, &c.w, Some(&c.b), c.stride, 0, self.kernels)
-                .map_err(ce)?
-                .relu()
-                .map_err(ce)?;
+            h = wm_nn::conv2d(&h, &c.w, Some(&c.b), c.stride, 0, wm_nn::Act::Relu, self.kernels).map_err(ce)?;
         }
         let mut h = h.flatten_from(1).map_err(ce)?;
         for l in &self.layers {

@@ -196,9 +196,9 @@ fn main() {
         let bias = Var::from_tensor(&randn(&mut rng, &[cout])).unwrap();
         let run = |x: &CTensor| {
             if transposed {
-                wm_nn::conv_transpose2d(x, &w, Some(&bias), 2, 0, op, k)
+                wm_nn::conv_transpose2d(x, &w, Some(&bias), 2, 0, op, wm_nn::Act::Identity, k)
             } else {
-                wm_nn::conv2d(x, &w, Some(&bias), 2, 0, k)
+                wm_nn::conv2d(x, &w, Some(&bias), 2, 0, wm_nn::Act::Identity, k)
             }
             .unwrap()
         };

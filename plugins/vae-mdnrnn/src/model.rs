@@ -7,7 +7,7 @@ use crate::params::{Params, ce};
 use candle_core::{D, Tensor};
 use rand_chacha::ChaCha8Rng;
 use wm_core::{Error, Result};
-pub use wm_nn::Backend;
+pub use wm_nn::{Act, Backend};
 
 /// A 2-D convolution (or transposed convolution) with bias.
 pub struct Conv {
@@ -70,13 +70,13 @@ impl Conv {
         })
     }
 
-    /// Applies the layer to `[B, C, H, W]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// Applies the layer and then `act` (fused into the op) to `[B, C, H, W]`.
+    pub fn forward(&self, x: &Tensor, act: Act) -> Result<Tensor> {
         let (w, b) = (&self.w, Some(&self.b));
         if self.transposed {
-            wm_nn::conv_transpose2d(x, w, b, self.stride, 0, self.output_padding, self.backend)
+            wm_nn::conv_transpose2d(x, w, b, self.stride, 0, self.output_padding, act, self.backend)
         } else {
-            wm_nn::conv2d(x, w, b, self.stride, 0, self.backend)
+            wm_nn::conv2d(x, w, b, self.stride, 0, act, self.backend)
         }
         .map_err(ce)
     }
@@ -134,6 +134,7 @@ pub struct Vae {
     channels: usize,
     size: usize,
     last: usize,
+    backend: Backend,
     /// Latent size.
     pub latent: usize,
 }
@@ -194,6 +195,7 @@ impl Vae {
             channels,
             size,
             last,
+            backend,
             latent,
         })
     }
@@ -202,7 +204,7 @@ impl Vae {
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut h = x.clone();
         for c in &self.enc {
-            h = c.forward(&h)?.relu().map_err(ce)?;
+            h = c.forward(&h, Act::Relu)?;
         }
         let h = h.flatten_from(1).map_err(ce)?;
         Ok((self.mu.forward(&h)?, self.logsigma.forward(&h)?))
@@ -220,12 +222,7 @@ impl Vae {
             .map_err(ce)?;
         let n = self.dec.len();
         for (i, c) in self.dec.iter().enumerate() {
-            h = c.forward(&h)?;
-            h = if i + 1 < n {
-                h.relu().map_err(ce)?
-            } else {
-                candle_nn::ops::sigmoid(&h).map_err(ce)?
-            };
+            h = c.forward(&h, if i + 1 < n { Act::Relu } else { Act::Sigmoid })?;
         }
         debug_assert_eq!(h.dims(), [b, self.channels, self.size, self.size]);
         Ok(h)
@@ -239,16 +236,8 @@ impl Vae {
         let (mu, logsigma) = self.encode(x)?;
         let z = (&mu + (logsigma.exp().map_err(ce)? * eps).map_err(ce)?).map_err(ce)?;
         let y = self.decode(&z)?;
-        let recon = (y - x)
-            .map_err(ce)?
-            .sqr()
-            .map_err(ce)?
-            .flatten_from(1)
-            .map_err(ce)?
-            .sum(1)
-            .map_err(ce)?
-            .mean_all()
-            .map_err(ce)?;
+        let b = x.dim(0).map_err(ce)?;
+        let recon = (wm_nn::squared_error_sum(&y, x, self.backend).map_err(ce)? / b as f64).map_err(ce)?;
         // KL(q || N(0, I)) = -0.5 * sum(1 + 2 logsigma - mu^2 - sigma^2)
         let two_ls = (&logsigma * 2.0).map_err(ce)?;
         let kl = ((two_ls.exp().map_err(ce)? + mu.sqr().map_err(ce)?).map_err(ce)? - two_ls).map_err(ce)?;
