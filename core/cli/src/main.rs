@@ -211,6 +211,8 @@ fn main() -> ExitCode {
     unsafe {
         wm_env_zenoh::net::use_runtime_default()
     };
+    // SAFETY: as above.
+    unsafe { wm_nn::use_candle_threads_default() };
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,

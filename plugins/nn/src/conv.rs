@@ -9,7 +9,7 @@
 
 use crate::Act;
 use crate::gemm::{M, gemm};
-use crate::par::{parts, ranges, run_all, run_pull, split_by_ranges, with_scratch};
+use crate::par::{parts, ranges, run_all, run_pull, split_by_ranges, with_scratch, zeros};
 use crate::simd::dispatch;
 use std::sync::Mutex;
 
@@ -317,7 +317,7 @@ dispatch! {
 pub(crate) fn act_backward(act: Act, y: &[f32], dy: &[f32]) -> Vec<f32> {
     assert_eq!(y.len(), dy.len(), "activation output and gradient differ in size");
     let n = dy.len();
-    let mut dz = vec![0f32; n];
+    let mut dz = zeros(n);
     const CHUNK: usize = 1 << 14;
     let chunks = n.div_ceil(CHUNK);
     let mut rest: &mut [f32] = &mut dz;
@@ -358,11 +358,23 @@ fn scatter(block: &[f32], c: usize, n: usize, nb: usize, bias: Option<&[f32]>, d
     }
 }
 
-/// Per-channel sums of `[batch, c, n]`.
+/// Per-channel sums of `[batch, c, n]`: partial sums per part of the batch (in parallel when
+/// large), added in part order.
 fn channel_sums(dy: &[f32], c: usize, n: usize) -> Vec<f32> {
+    let b = dy.len() / (c * n).max(1);
+    let rs = ranges(b, parts(4 * dy.len(), b));
+    let partial: Vec<Mutex<Vec<f64>>> = rs.iter().map(|_| Mutex::new(vec![0f64; c])).collect();
+    run_pull(rs.iter().cloned().enumerate().collect(), |_, (part, r)| {
+        let mut db = partial[part].lock().expect("partial lock");
+        for (i, plane) in dy[r.start * c * n..r.end * c * n].chunks_exact(n).enumerate() {
+            db[i % c] += crate::simd::sum(plane);
+        }
+    });
     let mut db = vec![0f64; c];
-    for (i, plane) in dy.chunks_exact(n).enumerate() {
-        db[i % c] += crate::simd::sum(plane);
+    for p in partial {
+        db.iter_mut()
+            .zip(p.into_inner().expect("partial lock"))
+            .for_each(|(a, b)| *a += b);
     }
     db.into_iter().map(|v| v as f32).collect()
 }
@@ -399,7 +411,7 @@ fn reduce(mut partials: Vec<f32>, len: usize) -> Vec<f32> {
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cout: usize, act: Act) -> Vec<f32> {
     let (n, kk, img) = (g.cols(), g.rows(), g.img());
-    let mut y = vec![0f32; b * cout * n];
+    let mut y = zeros(b * cout * n);
     let rs = ranges(b, parts(2 * b * cout * n * kk, b));
     let items: Vec<_> = rs.iter().cloned().zip(split_by_ranges(&mut y, &rs, cout * n)).collect();
     run_all(items, |(range, ych)| {
@@ -457,7 +469,7 @@ pub(crate) fn conv2d_bwd(
     let flops = 2 * b * cout * n * kk * (usize::from(need.x) + usize::from(need.w));
     let wlen = if need.w { cout * kk } else { 0 };
     let rs = ranges(b, bwd_parts(flops, b, wlen));
-    let mut dx = vec![0f32; if need.x { b * img } else { 0 }];
+    let mut dx = zeros(if need.x { b * img } else { 0 });
     let mut dw = vec![0f32; wlen * rs.len()];
     let dxs = if need.x {
         split_by_ranges(&mut dx, &rs, img).into_iter().map(Some).collect()
@@ -512,7 +524,7 @@ pub(crate) fn conv2d_bwd(
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv_t_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cin: usize, act: Act) -> Vec<f32> {
     let (n, kk, img) = (g.cols(), g.rows(), g.img());
-    let mut y = vec![0f32; b * img];
+    let mut y = zeros(b * img);
     let plane = g.h * g.w;
     let rs = ranges(b, parts(2 * b * cin * n * kk, b));
     let items: Vec<_> = rs.iter().cloned().zip(split_by_ranges(&mut y, &rs, img)).collect();
@@ -565,7 +577,7 @@ pub(crate) fn conv_t_bwd(
     let flops = 2 * b * cin * n * kk * (usize::from(need.x) + usize::from(need.w));
     let wlen = if need.w { cin * kk } else { 0 };
     let rs = ranges(b, bwd_parts(flops, b, wlen));
-    let mut dx = vec![0f32; if need.x { b * cin * n } else { 0 }];
+    let mut dx = zeros(if need.x { b * cin * n } else { 0 });
     let mut dw = vec![0f32; wlen * rs.len()];
     let dxs = if need.x {
         split_by_ranges(&mut dx, &rs, cin * n).into_iter().map(Some).collect()

@@ -67,6 +67,32 @@ pub fn tune_allocator() {
     });
 }
 
+/// What [`use_candle_threads_default`] sets `CANDLE_NUM_THREADS` to: `"1"`, so candle's own
+/// element-wise thread pool has no workers and its element-wise ops run on the calling
+/// thread.
+pub const CANDLE_THREADS_DEFAULT: &str = "1";
+
+/// Sets `CANDLE_NUM_THREADS` to [`CANDLE_THREADS_DEFAULT`] unless it is set already.
+///
+/// candle 0.11 runs large element-wise ops on a thread pool of its own (besides rayon's).
+/// Its workers are pinned to cores and spin (25,000 `pause` instructions, about a
+/// millisecond) after every op. On a 2-core machine that takes a core away from this crate's
+/// kernels, which run on rayon's threads. The heavy work is in this crate's kernels, and
+/// candle's remaining element-wise ops are small, so one thread costs them little (VAE
+/// training step at batch 32 on 2 threads: median 76 ms with candle's pool, 69 ms without;
+/// docs/RESULTS.md, "Neural-network speed"). candle reads the variable once, at its first
+/// element-wise op.
+///
+/// # Safety
+/// Changes the process environment: call it first thing in `main`, before any other thread
+/// starts (the `wmrun` binary and the benchmarks do).
+pub unsafe fn use_candle_threads_default() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: the caller guarantees no other thread runs yet.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", CANDLE_THREADS_DEFAULT) };
+    }
+}
+
 use candle_core::{DType, Device, Result, Tensor, bail};
 use serde::{Deserialize, Serialize};
 

@@ -16,7 +16,7 @@
 
 use crate::gemm::{M, gemm};
 use crate::ops::{slice, with_values};
-use crate::par::{MIN_PARALLEL_FLOPS, ranges, run_all, split_by_ranges, threads, with_scratch};
+use crate::par::{MIN_PARALLEL_FLOPS, ranges, run_all, split_by_ranges, threads, with_scratch, zeros};
 use crate::simd::{dispatch, sigmoid, tanh};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 use std::sync::{Arc, Mutex};
@@ -162,6 +162,29 @@ dispatch! {
     }
 }
 
+dispatch! {
+    /// `wt [cols, rows] = w^T` for a row-major `w [rows, cols]`: 16 rows at a time, so the
+    /// writes are runs of 16 and the reads 16 sequential streams.
+    fn transpose(w: &[f32], rows: usize, cols: usize, wt: &mut [f32]) {
+        const R: usize = 16;
+        let full = rows / R * R;
+        for j0 in (0..full).step_by(R) {
+            let block: [&[f32]; R] = std::array::from_fn(|i| &w[(j0 + i) * cols..][..cols]);
+            for k in 0..cols {
+                let dst = &mut wt[k * rows + j0..][..R];
+                for i in 0..R {
+                    dst[i] = block[i][k];
+                }
+            }
+        }
+        for j in full..rows {
+            for k in 0..cols {
+                wt[k * rows + j] = w[j * cols + k];
+            }
+        }
+    }
+}
+
 impl CustomOp3 for LstmSeq {
     fn name(&self) -> &'static str {
         "wm-nn-lstm"
@@ -179,21 +202,22 @@ impl CustomOp3 for LstmSeq {
         let (b, t, h) = self.dims(l1.shape(), l2.shape(), l3.shape())?;
         let (gx, w, bias) = (slice(s1, l1, "lstm")?, slice(s2, l2, "lstm")?, slice(s3, l3, "lstm")?);
         let g4 = 4 * h;
-        let mut y = vec![0f32; b * t * h];
+        let mut y = zeros(b * t * h);
+        // The gates start as `gx + bias`, written once (no zeroing first).
+        let mut gates = Vec::with_capacity(b * t * g4);
+        for row in gx.chunks_exact(g4) {
+            gates.extend(row.iter().zip(bias).map(|(x, bb)| x + bb));
+        }
         let mut st = Stash {
-            c: vec![0f32; b * t * h],
-            gates: vec![0f32; b * t * g4],
-            prev_h: vec![0f32; b * t * h],
-            prev_c: vec![0f32; b * t * h],
-            tanh_c: vec![0f32; b * t * h],
+            c: zeros(b * t * h),
+            gates,
+            prev_h: zeros(b * t * h),
+            prev_c: zeros(b * t * h),
+            tanh_c: zeros(b * t * h),
         };
         // W_hh^T as a row-major [H, 4H]: the GEMM then streams it without repacking it every step.
         let mut wt = vec![0f32; h * g4];
-        for (j, row) in w.chunks_exact(h).enumerate() {
-            for (k, &v) in row.iter().enumerate() {
-                wt[k * g4 + j] = v;
-            }
-        }
+        transpose(w, g4, h, &mut wt);
         let wt = &wt;
         let rs = ranges(b, row_parts(2 * b * t * g4 * h, b));
         let items: Vec<_> = rs
@@ -214,13 +238,6 @@ impl CustomOp3 for LstmSeq {
                 pc[r * t * h..][..h].copy_from_slice(&self.c0[row * h..][..h]);
             }
             for s in 0..t {
-                for r in 0..nb {
-                    let row = range.start + r;
-                    let dst = &mut gates[(r * t + s) * g4..][..g4];
-                    for ((d, &x), &bb) in dst.iter_mut().zip(&gx[(row * t + s) * g4..][..g4]).zip(bias) {
-                        *d = x + bb;
-                    }
-                }
                 gemm(
                     nb,
                     g4,
@@ -269,7 +286,7 @@ impl CustomOp3 for LstmSeq {
             bail!("wm-nn lstm: backward without a forward")
         };
         let g4 = 4 * h;
-        let mut dgx = vec![0f32; b * t * g4];
+        let mut dgx = zeros(b * t * g4);
         let np = row_parts(4 * b * t * g4 * h, b);
         with_values(w, "lstm", |w| {
             with_values(dy, "lstm", |dy| {
@@ -355,5 +372,24 @@ impl CustomOp3 for LstmSeq {
             None
         };
         Ok((dgx, dw, db))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transpose_matches_a_naive_one() {
+        for (rows, cols) in [(1, 1), (16, 3), (40, 7), (1024, 256), (33, 17)] {
+            let w: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let mut wt = vec![-1.0; rows * cols];
+            transpose(&w, rows, cols, &mut wt);
+            for j in 0..rows {
+                for k in 0..cols {
+                    assert_eq!(wt[k * rows + j], w[j * cols + k], "{rows}x{cols} at {j},{k}");
+                }
+            }
+        }
     }
 }

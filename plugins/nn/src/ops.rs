@@ -267,7 +267,7 @@ impl CustomOp2 for SquaredErrorSum {
         let scale = 2.0 * g.to_scalar::<f32>()?;
         let dy = with_values(y, op, |yv| {
             with_values(t, op, |tv| {
-                let mut d = vec![0f32; yv.len()];
+                let mut d = crate::par::zeros(yv.len());
                 scaled_diff(yv, tv, scale, &mut d);
                 d
             })

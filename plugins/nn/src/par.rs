@@ -92,6 +92,41 @@ pub(crate) fn run_all<T: Send>(items: Vec<T>, f: impl Fn(T) + Sync) {
     run_pull(items, |_, item| f(item));
 }
 
+/// A pointer the pool's threads may share (each writes its own disjoint range).
+struct SharedPtr(*mut f32);
+
+// SAFETY: the pointer is only used by `zeros`, whose threads write disjoint ranges of one
+// allocation that outlives them.
+unsafe impl Send for SharedPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SharedPtr {}
+
+impl SharedPtr {
+    fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// `n` zeros, written by all the threads at once when `n` is large. Outputs and gradients of
+/// a layer are megabytes; glibc's `calloc` zeroes reused memory with one `memset` on the
+/// calling thread, which was a tenth of that thread's time in a VAE step on two threads.
+pub(crate) fn zeros(n: usize) -> Vec<f32> {
+    const MIN: usize = 1 << 18;
+    if n < MIN || threads() == 1 {
+        return vec![0.0; n];
+    }
+    let mut v: Vec<f32> = Vec::with_capacity(n);
+    let base = SharedPtr(v.as_mut_ptr());
+    run_all(ranges(n, threads()), |r| {
+        // SAFETY: `r` lies inside the allocation's capacity `n` and the ranges do not
+        // overlap; all-zero bytes are the f32 value 0.0.
+        unsafe { std::ptr::write_bytes(base.get().add(r.start), 0, r.len()) }
+    });
+    // SAFETY: all `n` values were initialised above (the ranges cover `0..n`).
+    unsafe { v.set_len(n) };
+    v
+}
+
 thread_local! {
     static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
@@ -127,6 +162,15 @@ pub(crate) fn with_scratch<const N: usize, R>(lens: [usize; N], f: impl FnOnce([
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn zeros_are_zero_at_every_size() {
+        for n in [0, 1, 1000, (1 << 18) - 1, 1 << 18, 3 * (1 << 18) + 7] {
+            let v = zeros(n);
+            assert_eq!(v.len(), n);
+            assert!(v.iter().all(|&x| x.to_bits() == 0), "n {n}");
+        }
+    }
 
     #[test]
     fn ranges_cover_everything_once() {

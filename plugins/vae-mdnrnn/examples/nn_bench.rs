@@ -148,8 +148,12 @@ const LAYERS: [(&str, bool, usize, usize, usize, usize); 8] = [
 
 fn main() {
     let o = opts();
-    // As the world model does when it is made with the fast kernels (before any allocation here).
+    // As the world model does when it is made with the fast kernels (before any allocation
+    // here), and as `wmrun` does first thing. The plain-candle rows keep candle's own
+    // element-wise thread pool: the best setting for candle's ops alone.
     if o.kernels == Backend::Fast {
+        // SAFETY: no other thread runs yet.
+        unsafe { wm_nn::use_candle_threads_default() };
         wm_nn::tune_allocator();
     }
     let want = |row: &str| {
