@@ -6,6 +6,7 @@
 //! - [`conv2d`] and [`conv_transpose2d`] (NCHW, square kernels, bias and activation fused):
 //!   im2col / col2im around one GEMM per block of samples, forward and backward;
 //! - [`squared_error_sum`]: a reconstruction loss as one op;
+//! - [`mixture_nll`]: a mixture-density network's loss as one op;
 //! - [`lstm`]: the LSTM recurrence over a whole sequence as one op, with its backward through
 //!   time and per-step state resets;
 //! - [`adamw_step`] (and its parts [`grad_norm`], [`adamw_update`]): AdamW with global
@@ -27,6 +28,7 @@ mod adam;
 mod conv;
 mod gemm;
 mod lstm;
+mod mdn;
 mod ops;
 mod par;
 mod simd;
@@ -241,6 +243,47 @@ pub fn squared_error_sum(y: &Tensor, target: &Tensor, backend: Backend) -> Resul
         return (y - target)?.sqr()?.sum_all();
     }
     y.contiguous()?.apply_op2(&target.contiguous()?, ops::SquaredErrorSum)
+}
+
+/// The negative log-likelihood of targets `z [N, L]` under diagonal Gaussian mixtures of `k`
+/// components (a mixture-density network's loss), one per row: `params [N, K + 2KL]` holds
+/// per row the `K` mixture logits, then the `K x L` means, then the `K x L` log standard
+/// deviations, which are clamped to `logsigma_range` first (a gradient flows only inside the
+/// range). Returns `[N]`: `-log sum_k pi_k prod_d N(z_d; mu_kd, sigma_kd)` by log-sum-exp,
+/// finite however far the target. Gradients flow to `params`, and to `z` when it is a
+/// variable.
+pub fn mixture_nll(
+    params: &Tensor,
+    z: &Tensor,
+    k: usize,
+    logsigma_range: (f32, f32),
+    backend: Backend,
+) -> Result<Tensor> {
+    let (n, w) = params.dims2()?;
+    let (nz, l) = z.dims2()?;
+    if n != nz || k == 0 || w != k * (1 + 2 * l) {
+        bail!(
+            "mixture_nll: parameters {:?} and targets {:?} do not fit {k} components (expected [N, K + 2KL] and [N, L])",
+            params.dims(),
+            z.dims()
+        )
+    }
+    let (lo, hi) = logsigma_range;
+    if lo.is_nan() || hi.is_nan() || lo > hi {
+        bail!("mixture_nll: empty log-sigma range ({lo}, {hi})")
+    }
+    if backend.is_candle() || !fast_ok(params) || !fast_ok(z) {
+        let mu = params.narrow(1, k, k * l)?.reshape((n, k, l))?;
+        let ls = params.narrow(1, k + k * l, k * l)?.reshape((n, k, l))?.clamp(lo, hi)?;
+        let log_pi = candle_nn::ops::log_softmax(&params.narrow(1, 0, k)?, candle_core::D::Minus1)?;
+        let x = (z.unsqueeze(1)?.broadcast_sub(&mu)? / ls.exp()?)?;
+        let comp = ((x.sqr()? * -0.5)? - &ls)?;
+        let comp = (comp - 0.5 * (2.0 * std::f64::consts::PI).ln())?.sum(2)?;
+        return (comp + log_pi)?.log_sum_exp(1)?.neg();
+    }
+    params
+        .contiguous()?
+        .apply_op2(&z.contiguous()?, mdn::MixtureNll { k, lo, hi })
 }
 
 /// What [`lstm`] returns.

@@ -487,6 +487,56 @@ fn squared_error_sum_matches_candle() {
     assert!(e.contains("differ"), "{e}");
 }
 
+#[test]
+fn mixture_nll_matches_candle() {
+    for (case, &(n, k, l, z_grad)) in [(7usize, 5usize, 32usize, false), (3, 1, 3, true), (64, 4, 5, true)]
+        .iter()
+        .enumerate()
+    {
+        let run = |backend: Backend| {
+            let mut rng = ChaCha8Rng::seed_from_u64(40 + case as u64);
+            // Log-sigmas spread over [-9, 5], so some fall outside the clamp range [-7, 3].
+            let mut v = values(&randn(&mut rng, &[n, k * (1 + 2 * l)]));
+            for row in v.chunks_exact_mut(k * (1 + 2 * l)) {
+                for s in &mut row[k + k * l..] {
+                    *s = *s * 7.0 - 2.0;
+                }
+            }
+            let p = Var::from_tensor(&Tensor::from_vec(v, (n, k * (1 + 2 * l)), &Device::Cpu).unwrap()).unwrap();
+            let z = Var::from_tensor(&(randn(&mut rng, &[n, l]) * 2.0).unwrap()).unwrap();
+            let zin = if z_grad {
+                z.as_tensor().clone()
+            } else {
+                z.as_tensor().detach()
+            };
+            let nll = wm_nn::mixture_nll(p.as_tensor(), &zin, k, (-7.0, 3.0), backend).unwrap();
+            assert_eq!(nll.dims(), [n]);
+            let r = randn(&mut rng, &[n]);
+            let g = (&nll * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let dz = g.get(&z).cloned();
+            assert_eq!(
+                dz.is_some(),
+                z_grad,
+                "a gradient of the targets only when they are a variable"
+            );
+            (nll, g.get(&p).unwrap().clone(), dz)
+        };
+        let (nll, dp, dz) = run(Backend::Fast);
+        let (nll_ref, dp_ref, dz_ref) = run(Backend::Candle);
+        close(&format!("case {case} nll"), &nll, &nll_ref, 1e-4);
+        close(&format!("case {case} dparams"), &dp, &dp_ref, 1e-4);
+        if let (Some(a), Some(b)) = (dz, dz_ref) {
+            close(&format!("case {case} dz"), &a, &b, 1e-4);
+        }
+    }
+    let p = Tensor::zeros((2, 11), DType::F32, &Device::Cpu).unwrap();
+    let z = Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
+    let e = wm_nn::mixture_nll(&p, &z, 2, (-7.0, 3.0), Backend::Fast)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("do not fit"), "{e}");
+}
+
 /// Outputs and gradients (of `sum(h * r1)`) of an LSTM over a sequence.
 fn lstm_run(dims: (usize, usize, usize, usize), with_keep: bool, backend: Backend, seed: u64) -> Vec<(String, Tensor)> {
     let (b, t, i, h) = dims;

@@ -347,7 +347,7 @@ impl VaeMdnRnn {
         let h = self.lstm.sequence(&x, &keep)?;
         let out = self.head.forward(&h.reshape((b * t, self.cfg.hidden)).map_err(ce)?)?;
         let target = z.narrow(1, 1, t).map_err(ce)?.reshape((b * t, l)).map_err(ce)?;
-        let nll = mixture_nll(&out, &target)?;
+        let nll = mixture_nll(&out, &target, self.cfg.kernels)?;
         let r = r.reshape(b * t).map_err(ce)?;
         let d = d.reshape(b * t).map_err(ce)?;
         let rmse = (out.reward - &r).map_err(ce)?.sqr().map_err(ce)?;

@@ -304,6 +304,9 @@ pub struct MdnHead {
 
 /// The head's outputs for a batch.
 pub struct MdnOut {
+    /// `[B, K + 2KL]` the mixture's raw parameters (logits, means, log standard deviations
+    /// before the clamp), what [`mixture_nll`] reads.
+    pub params: Tensor,
     /// `[B, K]` log mixture weights (log-softmax).
     pub log_pi: Tensor,
     /// `[B, K, L]` means.
@@ -338,11 +341,12 @@ impl MdnHead {
             .map_err(ce)?
             .reshape((b, k, l))
             .map_err(ce)?
-            .clamp(-7f32, 3f32)
+            .clamp(LOGSIGMA_RANGE.0, LOGSIGMA_RANGE.1)
             .map_err(ce)?;
         let reward = y.narrow(1, k + 2 * k * l, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
         let done_logit = y.narrow(1, k + 2 * k * l + 1, 1).map_err(ce)?.squeeze(1).map_err(ce)?;
         Ok(MdnOut {
+            params: y.narrow(1, 0, k + 2 * k * l).map_err(ce)?,
             log_pi,
             mu,
             logsigma,
@@ -353,14 +357,12 @@ impl MdnHead {
 }
 
 /// `[B]` exact mixture negative log-likelihood of targets `z [B, L]`, by log-sum-exp over the
-/// components: `-log sum_k pi_k prod_d N(z_d; mu_kd, sigma_kd)`.
-pub fn mixture_nll(out: &MdnOut, z: &Tensor) -> Result<Tensor> {
-    let z = z.unsqueeze(1).map_err(ce)?;
-    let sigma = out.logsigma.exp().map_err(ce)?;
-    let x = (z.broadcast_sub(&out.mu).map_err(ce)? / sigma).map_err(ce)?;
-    let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
-    let comp = ((x.sqr().map_err(ce)? * -0.5).map_err(ce)? - &out.logsigma).map_err(ce)?;
-    let comp = (comp - half_log_2pi).map_err(ce)?.sum(2).map_err(ce)?;
-    let total = (comp + &out.log_pi).map_err(ce)?.log_sum_exp(1).map_err(ce)?;
-    total.neg().map_err(ce)
+/// components: `-log sum_k pi_k prod_d N(z_d; mu_kd, sigma_kd)` (one fused op on the fast
+/// kernels).
+pub fn mixture_nll(out: &MdnOut, z: &Tensor, backend: Backend) -> Result<Tensor> {
+    let k = out.log_pi.dim(1).map_err(ce)?;
+    wm_nn::mixture_nll(&out.params, z, k, LOGSIGMA_RANGE, backend).map_err(ce)
 }
+
+/// The range the head's log standard deviations are clamped to, for stability.
+pub const LOGSIGMA_RANGE: (f32, f32) = (-7.0, 3.0);

@@ -52,7 +52,18 @@ fn mixture_nll_matches_the_closed_form() {
     )
     .unwrap();
     let zero = CTensor::zeros(1, CDType::F32, &Device::Cpu).unwrap();
+    // The raw parameters: log-probabilities are logits too (their softmax is the same).
+    let params = CTensor::cat(
+        &[
+            &log_pi,
+            &mu.flatten_from(1).unwrap(),
+            &logsigma.flatten_from(1).unwrap(),
+        ],
+        1,
+    )
+    .unwrap();
     let out = model::MdnOut {
+        params,
         log_pi,
         mu,
         logsigma,
@@ -61,15 +72,18 @@ fn mixture_nll_matches_the_closed_form() {
     };
     let z = [0.4f64, 1.5];
     let zt = CTensor::from_vec(z.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 2), &Device::Cpu).unwrap();
-    let got = mixture_nll(&out, &zt).unwrap().to_vec1::<f32>().unwrap()[0] as f64;
-    let pdf =
-        |x: f64, m: f64, s: f64| (-(x - m).powi(2) / (2.0 * s * s)).exp() / (s * (2.0 * std::f64::consts::PI).sqrt());
-    let p = 0.3 * pdf(z[0], 0.0, 0.5) * pdf(z[1], 1.0, 2.0) + 0.7 * pdf(z[0], -1.0, 1.0) * pdf(z[1], 2.0, 0.25);
-    assert!((got + p.ln()).abs() < 1e-4, "{got} vs {}", -p.ln());
-    // A far-away target stays finite (log-sum-exp, not a log of a sum of underflowed terms).
-    let far = CTensor::from_vec(vec![60f32, -80.0], (1, 2), &Device::Cpu).unwrap();
-    let v = mixture_nll(&out, &far).unwrap().to_vec1::<f32>().unwrap()[0];
-    assert!(v.is_finite() && v > 1000.0, "{v}");
+    for backend in [Backend::Fast, Backend::Candle] {
+        let got = mixture_nll(&out, &zt, backend).unwrap().to_vec1::<f32>().unwrap()[0] as f64;
+        let pdf = |x: f64, m: f64, s: f64| {
+            (-(x - m).powi(2) / (2.0 * s * s)).exp() / (s * (2.0 * std::f64::consts::PI).sqrt())
+        };
+        let p = 0.3 * pdf(z[0], 0.0, 0.5) * pdf(z[1], 1.0, 2.0) + 0.7 * pdf(z[0], -1.0, 1.0) * pdf(z[1], 2.0, 0.25);
+        assert!((got + p.ln()).abs() < 1e-4, "{backend}: {got} vs {}", -p.ln());
+        // A far-away target stays finite (log-sum-exp, not a log of a sum of underflowed terms).
+        let far = CTensor::from_vec(vec![60f32, -80.0], (1, 2), &Device::Cpu).unwrap();
+        let v = mixture_nll(&out, &far, backend).unwrap().to_vec1::<f32>().unwrap()[0];
+        assert!(v.is_finite() && v > 1000.0, "{backend}: {v}");
+    }
 }
 
 #[test]
