@@ -330,11 +330,12 @@ pub fn lstm(
     if backend.is_candle() || all.iter().any(|t| !fast_ok(t)) || keep.is_some_and(|k| !fast_ok(k)) {
         return lstm_candle(x, w_ih, w_hh, bias, h0, c0, keep);
     }
-    let gx = x.reshape((b * t, i))?.matmul(&w_ih.t()?)?.reshape((b, t, 4 * h))?;
+    // The bias as one more column of W_ih: the op has room for three inputs.
+    let wib = Tensor::cat(&[w_ih, &bias.unsqueeze(1)?], 1)?;
     let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
     let op = lstm::LstmSeq::new(values(h0)?, values(c0)?, keep.map(values).transpose()?);
     let cells = op.cells();
-    let hs = gx.apply_op3(&w_hh.contiguous()?, &bias.contiguous()?, op)?;
+    let hs = x.contiguous()?.apply_op3(&wib, &w_hh.contiguous()?, op)?;
     let c = lstm::cells(&cells).ok_or_else(|| candle_core::Error::Msg("wm-nn lstm: no cell states".into()))?;
     Ok(LstmOutput {
         h: hs,

@@ -1,9 +1,11 @@
 //! The LSTM recurrence over a whole sequence as one op, forward and backward (PyTorch's gate
 //! order i, f, g, o).
 //!
-//! The input projection `x W_ih^T` is one large matmul done by candle before the op; the op
-//! takes its result `gx [B, T, 4H]`, `W_hh [4H, H]` and the bias `[4H]` and runs the
-//! recurrence. Its output is the hidden states `h [B, T, H]`; the cell states are kept in a
+//! The op takes `x [B, T, I]`, `[W_ih | bias] [4H, I + 1]` (the input weights with the bias
+//! as one more column) and `W_hh [4H, H]`. The input projection `x W_ih^T + bias` of every
+//! step is one GEMM at the start, and its gradients (of the weights, the bias and `x`) are
+//! GEMMs at the end of the backward: no tensor of pre-activations goes through candle's
+//! autograd. Its output is the hidden states `h [B, T, H]`; the cell states are kept in a
 //! shared [`Cells`] handle (constants: no gradient flows back through them). The batch
 //! rows are independent, so each thread runs the whole sequence for its share of the rows:
 //! one hand-off per op rather than one per step. The forward keeps the activated gates and
@@ -43,7 +45,7 @@ pub(crate) fn cells(c: &Cells) -> Option<Vec<f32>> {
     c.lock().expect("stash lock").as_ref().map(|s| s.c.clone())
 }
 
-/// The recurrence op: `(gx, W_hh, bias)` to `h [B, T, H]`.
+/// The recurrence op: `(x, [W_ih | bias], W_hh)` to `h [B, T, H]`.
 pub(crate) struct LstmSeq {
     /// `[B, H]` initial hidden state.
     pub h0: Vec<f32>,
@@ -69,11 +71,14 @@ impl LstmSeq {
         self.stash.clone()
     }
 
-    fn dims(&self, gx: &Shape, w: &Shape, bias: &Shape) -> Result<(usize, usize, usize)> {
-        let (b, t, g4) = gx.dims3()?;
+    /// `(B, T, I, H)` of a call, checked.
+    fn dims(&self, x: &Shape, wib: &Shape, w: &Shape) -> Result<(usize, usize, usize, usize)> {
+        let (b, t, i) = x.dims3()?;
         let (w4, h) = w.dims2()?;
-        if g4 != 4 * h || w4 != 4 * h || bias.dims() != [4 * h] {
-            bail!("wm-nn lstm: gates {gx:?} and W_hh {w:?} do not fit (expected [B, T, 4H] and [4H, H])")
+        if w4 != 4 * h || wib.dims() != [4 * h, i + 1] {
+            bail!(
+                "wm-nn lstm: input {x:?}, [W_ih | bias] {wib:?} and W_hh {w:?} do not fit (expected [B, T, I], [4H, I + 1] and [4H, H])"
+            )
         }
         if self.h0.len() != b * h || self.c0.len() != b * h {
             bail!(
@@ -85,8 +90,13 @@ impl LstmSeq {
         if self.keep.as_ref().is_some_and(|k| k.len() != b * t) {
             bail!("wm-nn lstm: keep mask of the wrong size, expected [{b}, {t}]")
         }
-        Ok((b, t, h))
+        Ok((b, t, i, h))
     }
+}
+
+/// Threads for a one-off GEMM of `flops` (all of them unless it is small).
+fn gemm_threads(flops: usize) -> usize {
+    if flops < MIN_PARALLEL_FLOPS { 1 } else { threads() }
 }
 
 /// Parts of the batch rows: one per thread (more would only shrink the per-step GEMMs).
@@ -199,15 +209,27 @@ impl CustomOp3 for LstmSeq {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, t, h) = self.dims(l1.shape(), l2.shape(), l3.shape())?;
-        let (gx, w, bias) = (slice(s1, l1, "lstm")?, slice(s2, l2, "lstm")?, slice(s3, l3, "lstm")?);
+        let (b, t, ni, h) = self.dims(l1.shape(), l2.shape(), l3.shape())?;
+        let (x, wib, w) = (slice(s1, l1, "lstm")?, slice(s2, l2, "lstm")?, slice(s3, l3, "lstm")?);
         let g4 = 4 * h;
         let mut y = zeros(b * t * h);
-        // The gates start as `gx + bias`, written once (no zeroing first).
+        // The gates start as the bias (written once, no zeroing first), plus x W_ih^T.
+        let bias: Vec<f32> = wib.chunks_exact(ni + 1).map(|row| row[ni]).collect();
         let mut gates = Vec::with_capacity(b * t * g4);
-        for row in gx.chunks_exact(g4) {
-            gates.extend(row.iter().zip(bias).map(|(x, bb)| x + bb));
+        for _ in 0..b * t {
+            gates.extend_from_slice(&bias);
         }
+        gemm(
+            b * t,
+            g4,
+            ni,
+            &mut gates,
+            g4,
+            M::rows(x, ni),
+            M::t(wib, ni + 1),
+            true,
+            gemm_threads(2 * b * t * g4 * ni),
+        );
         let mut st = Stash {
             c: zeros(b * t * h),
             gates,
@@ -275,13 +297,13 @@ impl CustomOp3 for LstmSeq {
 
     fn bwd(
         &self,
-        gx: &Tensor,
+        x: &Tensor,
+        wib: &Tensor,
         w: &Tensor,
-        bias: &Tensor,
         _res: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (b, t, h) = self.dims(gx.shape(), w.shape(), bias.shape())?;
+        let (b, t, ni, h) = self.dims(x.shape(), wib.shape(), w.shape())?;
         let Some(st) = self.stash.lock().expect("stash lock").clone() else {
             bail!("wm-nn lstm: backward without a forward")
         };
@@ -333,11 +355,6 @@ impl CustomOp3 for LstmSeq {
         })??;
         let dw = if w.track_op() {
             let mut dw = vec![0f32; g4 * h];
-            let nt = if 2 * b * t * g4 * h < crate::par::MIN_PARALLEL_FLOPS {
-                1
-            } else {
-                threads()
-            };
             gemm(
                 g4,
                 h,
@@ -347,31 +364,59 @@ impl CustomOp3 for LstmSeq {
                 M::t(&dgx, g4),
                 M::rows(&st.prev_h, h),
                 false,
-                nt,
+                gemm_threads(2 * b * t * g4 * h),
             );
             Some(Tensor::from_vec(dw, (g4, h), w.device())?)
         } else {
             None
         };
-        let db = if bias.track_op() {
+        let dwib = if wib.track_op() {
+            // [dW_ih | dbias]: dgx^T x in the first I columns, the sums of dgx in the last.
+            let mut dwib = vec![0f32; g4 * (ni + 1)];
+            with_values(x, "lstm", |xv| {
+                gemm(
+                    g4,
+                    ni,
+                    b * t,
+                    &mut dwib,
+                    ni + 1,
+                    M::t(&dgx, g4),
+                    M::rows(xv, ni),
+                    false,
+                    gemm_threads(2 * b * t * g4 * ni),
+                )
+            })?;
             let mut db = vec![0f64; g4];
             for row in dgx.chunks_exact(g4) {
                 db.iter_mut().zip(row).for_each(|(d, &v)| *d += v as f64);
             }
-            Some(Tensor::from_vec(
-                db.into_iter().map(|v| v as f32).collect::<Vec<_>>(),
-                g4,
-                bias.device(),
-            )?)
+            for (row, d) in dwib.chunks_exact_mut(ni + 1).zip(db) {
+                row[ni] = d as f32;
+            }
+            Some(Tensor::from_vec(dwib, (g4, ni + 1), wib.device())?)
         } else {
             None
         };
-        let dgx = if gx.track_op() {
-            Some(Tensor::from_vec(dgx, (b, t, g4), gx.device())?)
+        let dx = if x.track_op() {
+            let mut dx = vec![0f32; b * t * ni];
+            with_values(wib, "lstm", |wv| {
+                gemm(
+                    b * t,
+                    ni,
+                    g4,
+                    &mut dx,
+                    ni,
+                    M::rows(&dgx, g4),
+                    M::rows(wv, ni + 1),
+                    false,
+                    gemm_threads(2 * b * t * g4 * ni),
+                )
+            })?;
+            Some(Tensor::from_vec(dx, (b, t, ni), x.device())?)
         } else {
             None
         };
-        Ok((dgx, dw, db))
+        Ok((dx, dwib, dw))
     }
 }
 
