@@ -23,14 +23,19 @@ pub(crate) struct MixtureNll {
     pub hi: f32,
 }
 
-/// `e^x`, but exactly 0 below -80. `exp` clamps its argument at -87, where it returns a
-/// value near the smallest normal float: products of that with a gradient are subnormal
-/// numbers, which cost the CPU a hundred times more in every later GEMM (an LSTM epoch took
-/// 3 s instead of 0.4 s once a few targets fell far from every component).
+/// `e^x`, but exactly 0 below -30 (`e^-30` is 1e-13, nothing next to the responsibilities
+/// that matter, which add up to 1). Smaller responsibilities times a gradient are subnormal
+/// numbers, which cost the CPU a hundred times more in this op and in every later GEMM: an
+/// LSTM epoch took 3 s instead of 0.4 s once a few targets fell far from every component,
+/// and 0.36 s instead of 0.29 s with the cut at -80.
 #[inline(always)]
 fn exp0(x: f32) -> f32 {
-    if x < -80.0 { 0.0 } else { exp(x) }
+    if x < -30.0 { 0.0 } else { exp(x) }
 }
+
+/// Gradients smaller than this leave the op as 0: no subnormal number reaches the GEMMs after
+/// it (a tiny distance `x` can still make one).
+const FLUSH: f32 = 1e-30;
 
 /// `max + ln sum exp(v - max)` of `v`.
 fn log_sum_exp(v: &[f32]) -> f32 {
@@ -127,6 +132,11 @@ impl CustomOp2 for MixtureNll {
                                     dz[i * l + d] += gi * resp * x * inv_sigma;
                                 }
                             }
+                        }
+                    }
+                    for v in dp.iter_mut().chain(dz.iter_mut()) {
+                        if v.abs() < FLUSH {
+                            *v = 0.0;
                         }
                     }
                     (dp, dz)
