@@ -31,6 +31,23 @@ fn close(what: &str, got: &Tensor, want: &Tensor, tol: f32) {
     }
 }
 
+/// An op's output, the gradient of its first input and (when wanted) of its second.
+type OpResult = (Tensor, Tensor, Option<Tensor>);
+
+/// Asserts two [`OpResult`]s agree within `tol` (see [`close`]).
+fn close_op(what: &str, got: &OpResult, want: &OpResult, tol: f32) {
+    close(&format!("{what} output"), &got.0, &want.0, tol);
+    close(&format!("{what} first gradient"), &got.1, &want.1, tol);
+    assert_eq!(
+        got.2.is_some(),
+        want.2.is_some(),
+        "{what}: second gradient on one side only"
+    );
+    if let (Some(a), Some(b)) = (&got.2, &want.2) {
+        close(&format!("{what} second gradient"), a, b, tol);
+    }
+}
+
 #[derive(Debug, Clone, Copy)]
 struct ConvCase {
     b: usize,
@@ -472,13 +489,7 @@ fn squared_error_sum_matches_candle() {
                 );
                 (loss, g.get(&y).unwrap().clone(), dt)
             };
-            let (l, dy, dt) = run(Backend::Fast);
-            let (lr, dyr, dtr) = run(Backend::Candle);
-            close(&format!("{shape:?} loss"), &l, &lr, 1e-5);
-            close(&format!("{shape:?} dy"), &dy, &dyr, 1e-5);
-            if let (Some(a), Some(b)) = (dt, dtr) {
-                close(&format!("{shape:?} dtarget"), &a, &b, 1e-5);
-            }
+            close_op(&format!("{shape:?}"), &run(Backend::Fast), &run(Backend::Candle), 1e-5);
         }
     }
     let a = randn(&mut rng, &[2, 3]);
@@ -521,13 +532,12 @@ fn mixture_nll_matches_candle() {
             );
             (nll, g.get(&p).unwrap().clone(), dz)
         };
-        let (nll, dp, dz) = run(Backend::Fast);
-        let (nll_ref, dp_ref, dz_ref) = run(Backend::Candle);
-        close(&format!("case {case} nll"), &nll, &nll_ref, 1e-4);
-        close(&format!("case {case} dparams"), &dp, &dp_ref, 1e-4);
-        if let (Some(a), Some(b)) = (dz, dz_ref) {
-            close(&format!("case {case} dz"), &a, &b, 1e-4);
-        }
+        close_op(
+            &format!("case {case}"),
+            &run(Backend::Fast),
+            &run(Backend::Candle),
+            1e-4,
+        );
     }
     let p = Tensor::zeros((2, 11), DType::F32, &Device::Cpu).unwrap();
     let z = Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
