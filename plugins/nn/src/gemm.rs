@@ -118,4 +118,23 @@ mod tests {
             assert_eq!(dst[i * (n + 2) + n], 1.0, "padding untouched");
         }
     }
+
+    #[test]
+    fn threads_do_not_change_the_sums() {
+        // The LSTM's one-off GEMMs run on all threads; the values must be those of one
+        // thread (the `gemm` crate splits rows and columns, never the inner dimension).
+        for (m, n, k) in [(256, 64, 2048), (48, 961, 128), (1024, 20, 300), (7, 3000, 65)] {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let run = |threads| {
+                let mut dst = vec![0.5f32; m * n];
+                gemm(m, n, k, &mut dst, n, M::rows(&a, k), M::rows(&b, n), true, threads);
+                dst.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            };
+            let one = run(1);
+            for t in [2, 3, 4] {
+                assert!(run(t) == one, "{m}x{n}x{k} on {t} threads");
+            }
+        }
+    }
 }

@@ -230,16 +230,27 @@ impl VaeMdnRnn {
             .as_u8()
             .ok_or_else(|| Error::Shape(format!("observations must be u8, got {}", obs.dtype())))?;
         let [d1, d2, d3] = want;
-        let t = CTensor::from_slice(px, (b, d1, d2, d3), &Device::Cpu)
-            .map_err(ce)?
-            .to_dtype(CDType::F32)
-            .map_err(ce)?;
-        let t = if self.channels_first {
-            t
+        // One pass from u8 (channels last, unless the space is channels first) to f32 in
+        // [0, 1], channels first: the same values as candle's `to_dtype`, `permute` and
+        // `/ 255` (`v * (1 / 255) + 0`), without a strided pass and two temporaries.
+        let scale = (1.0f64 / 255.0) as f32;
+        let mut v = Vec::with_capacity(px.len());
+        if self.channels_first {
+            v.extend(px.iter().map(|&p| p as f32 * scale));
         } else {
-            t.permute((0, 3, 1, 2)).map_err(ce)?
+            let (plane, c) = (d1 * d2, d3);
+            for img in px.chunks_exact(plane * c) {
+                for ch in 0..c {
+                    v.extend(img[ch..].iter().step_by(c).map(|&p| p as f32 * scale));
+                }
+            }
+        }
+        let shape = if self.channels_first {
+            (b, d1, d2, d3)
+        } else {
+            (b, d3, d1, d2)
         };
-        (t / 255.0).map_err(ce)
+        CTensor::from_vec(v, shape, &Device::Cpu).map_err(ce)
     }
 
     /// Actions `[B, A...]` as `f32 [B, A]` (one-hot for discrete actions).

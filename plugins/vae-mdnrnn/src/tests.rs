@@ -437,3 +437,38 @@ fn channels_first_frames_give_the_same_model() {
     let e = VaeMdnRnn::new(small(), &odd).err().unwrap().to_string();
     assert!(e.contains("observation_shape"), "{e}");
 }
+
+#[test]
+fn frames_convert_exactly_as_candle_ops_do() {
+    // `frames` is one hand-written pass; it must give the very values of candle's
+    // `to_dtype`, `permute` and `/ 255` (bit for bit), in both layouts.
+    let m = VaeMdnRnn::new(small(), &ctx(Space::discrete(3))).unwrap();
+    let px: Vec<u8> = (0..3 * 64 * 64 * 3).map(|i| (i * 7 % 256) as u8).collect();
+    let got = m
+        .frames(Tensor::from_u8(&[3, 64, 64, 3], px.clone()).unwrap().view())
+        .unwrap();
+    let t = CTensor::from_vec(px.clone(), (3, 64, 64, 3), &Device::Cpu).unwrap();
+    let want = (t.to_dtype(CDType::F32).unwrap().permute((0, 3, 1, 2)).unwrap() / 255.0).unwrap();
+    assert_eq!(got.dims(), [3, 3, 64, 64]);
+    let bits = |t: &CTensor| -> Vec<u32> {
+        t.flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect()
+    };
+    assert_eq!(bits(&got), bits(&want));
+    let first = WorldModelContext {
+        observation_space: Space::uniform_box(&[3, 64, 64], DType::U8, 0.0, 255.0),
+        ..ctx(Space::discrete(3))
+    };
+    let m = VaeMdnRnn::new(small(), &first).unwrap();
+    let got = m
+        .frames(Tensor::from_u8(&[3, 3, 64, 64], px.clone()).unwrap().view())
+        .unwrap();
+    let t = CTensor::from_vec(px, (3, 3, 64, 64), &Device::Cpu).unwrap();
+    let want = (t.to_dtype(CDType::F32).unwrap() / 255.0).unwrap();
+    assert_eq!(bits(&got), bits(&want));
+}
