@@ -5,8 +5,10 @@
 //!
 //! - [`conv2d`] and [`conv_transpose2d`] (NCHW, square kernels, bias and activation fused):
 //!   im2col / col2im around one GEMM per block of samples, forward and backward;
+//! - [`linear`]: a fully connected layer as one op;
 //! - [`squared_error_sum`]: a reconstruction loss as one op;
-//! - [`mixture_nll`]: a mixture-density network's loss as one op;
+//! - [`mixture_nll`]: a mixture-density network's loss as one op, and [`mdn_rnn_loss`]: the
+//!   whole loss of a world model's recurrent head (mixture, reward, done) as one op;
 //! - [`lstm`]: the LSTM recurrence over a whole sequence as one op, with its backward through
 //!   time and per-step state resets;
 //! - [`adamw_step`] (and its parts [`grad_norm`], [`adamw_update`]): AdamW with global
@@ -27,6 +29,7 @@
 mod adam;
 mod conv;
 mod gemm;
+mod linear;
 mod lstm;
 mod mdn;
 mod ops;
@@ -245,6 +248,27 @@ pub fn squared_error_sum(y: &Tensor, target: &Tensor, backend: Backend) -> Resul
     y.contiguous()?.apply_op2(&target.contiguous()?, ops::SquaredErrorSum)
 }
 
+/// A fully connected layer: `x [N, I]`, `w [O, I]`, optional `bias [O]` to
+/// `x w^T + bias` (`[N, O]`, PyTorch's `linear`). On the fast kernels, one GEMM each way per
+/// wanted gradient; gradients flow to every input that is a variable.
+pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, backend: Backend) -> Result<Tensor> {
+    let (_, i) = x.dims2()?;
+    let (o, wi) = w.dims2()?;
+    if wi != i {
+        bail!(
+            "linear: input {:?} and weight {:?} do not fit (expected [N, I] and [O, I])",
+            x.dims(),
+            w.dims()
+        )
+    }
+    let b = bias_or_zeros(bias, o, w)?;
+    if backend.is_candle() || !fast_ok(x) || !fast_ok(w) || !fast_ok(&b) {
+        return x.matmul(&w.t()?)?.broadcast_add(&b);
+    }
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, linear::Linear)
+}
+
 /// The negative log-likelihood of targets `z [N, L]` under diagonal Gaussian mixtures of `k`
 /// components (a mixture-density network's loss), one per row: `params [N, K + 2KL]` holds
 /// per row the `K` mixture logits, then the `K x L` means, then the `K x L` log standard
@@ -284,6 +308,62 @@ pub fn mixture_nll(
     params
         .contiguous()?
         .apply_op2(&z.contiguous()?, mdn::MixtureNll { k, lo, hi })
+}
+
+/// The loss of a world model's recurrent head (World Models' MDN-RNN) as one op, over `N`
+/// rows: `y [N, K + 2KL + 2]` holds per row the mixture's parameters as [`mixture_nll`] reads
+/// them (`K` logits, `K x L` means, `K x L` raw log standard deviations, clamped to
+/// `logsigma_range`), then the predicted reward and the done logit; the targets are the next
+/// latents `z [N, L]`, the rewards `r [N]` and the done flags `d [N]`. Returns `[3]`: the
+/// means over the rows of the mixture negative log-likelihood divided by `L`, of the squared
+/// reward error and of the logistic loss of the done logit (so the training loss is their
+/// sum). On the fast kernels this is one op, forward and backward, instead of some thirty
+/// tensor ops each way; gradients flow to `y`, and to the targets when they are variables
+/// (that case takes the candle ops).
+#[allow(clippy::too_many_arguments)]
+pub fn mdn_rnn_loss(
+    y: &Tensor,
+    z: &Tensor,
+    r: &Tensor,
+    d: &Tensor,
+    k: usize,
+    logsigma_range: (f32, f32),
+    backend: Backend,
+) -> Result<Tensor> {
+    let (n, w) = y.dims2()?;
+    let (nz, l) = z.dims2()?;
+    if n != nz || k == 0 || w != k * (1 + 2 * l) + 2 || r.dims() != [n] || d.dims() != [n] {
+        bail!(
+            "mdn_rnn_loss: head outputs {:?}, latents {:?}, rewards {:?} and dones {:?} do not fit {k} components (expected [N, K + 2KL + 2], [N, L], [N] and [N])",
+            y.dims(),
+            z.dims(),
+            r.dims(),
+            d.dims()
+        )
+    }
+    let (lo, hi) = logsigma_range;
+    if lo.is_nan() || hi.is_nan() || lo > hi {
+        bail!("mdn_rnn_loss: empty log-sigma range ({lo}, {hi})")
+    }
+    let targets = [z, r, d];
+    if backend.is_candle() || !fast_ok(y) || targets.iter().any(|t| !fast_ok(t) || t.track_op()) {
+        let w = w - 2;
+        let nll = mixture_nll(&y.narrow(1, 0, w)?, z, k, logsigma_range, Backend::Candle)?;
+        let nll = (nll.mean_all()? / l as f64)?;
+        let se = (y.narrow(1, w, 1)?.squeeze(1)? - r)?.sqr()?.mean_all()?;
+        // The logistic loss, stable: max(x, 0) - x d + ln(1 + e^-|x|).
+        let x = y.narrow(1, w + 1, 1)?.squeeze(1)?;
+        let soft = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
+        let bce = ((x.relu()? - (&x * d)?)? + soft)?.mean_all()?;
+        return Tensor::stack(&[nll, se, bce], 0);
+    }
+    let targets = Tensor::cat(&[z, &r.unsqueeze(1)?, &d.unsqueeze(1)?], 1)?;
+    y.contiguous()?.apply_op2(
+        &targets,
+        mdn::MdnRnnLoss {
+            mdn: mdn::MixtureNll { k, lo, hi },
+        },
+    )
 }
 
 /// What [`lstm`] returns.

@@ -99,12 +99,22 @@ fn gemm_threads(flops: usize) -> usize {
     if flops < MIN_PARALLEL_FLOPS { 1 } else { threads() }
 }
 
-/// Parts of the batch rows: one per thread (more would only shrink the per-step GEMMs).
-fn row_parts(flops: usize, rows: usize) -> usize {
-    if flops < MIN_PARALLEL_FLOPS {
-        1
+/// Fewest batch rows a part gets: the GEMM microkernels are 6 rows of the batch wide, so a
+/// part of 8 rows runs a 6-wide and a 2-wide tile per step (2 threads over a batch of 16 were
+/// no faster than one).
+const MIN_PART_ROWS: usize = 12;
+
+/// How to share a recurrence over `rows` batch rows: `(parts, threads per step GEMM)`. One
+/// part per thread (more would only shrink the per-step GEMMs) when each gets
+/// `MIN_PART_ROWS` rows; otherwise one part whose per-step GEMMs use all the threads (the
+/// `gemm` crate splits their columns, so the values are those of one thread).
+fn row_parts(flops: usize, rows: usize) -> (usize, usize) {
+    if flops < MIN_PARALLEL_FLOPS || threads() == 1 {
+        (1, 1)
+    } else if rows >= threads() * MIN_PART_ROWS {
+        (threads(), 1)
     } else {
-        threads().min(rows).max(1)
+        (1, threads())
     }
 }
 
@@ -241,7 +251,8 @@ impl CustomOp3 for LstmSeq {
         let mut wt = vec![0f32; h * g4];
         transpose(w, g4, h, &mut wt);
         let wt = &wt;
-        let rs = ranges(b, row_parts(2 * b * t * g4 * h, b));
+        let (np, gt) = row_parts(2 * b * t * g4 * h, b);
+        let rs = ranges(b, np);
         let items: Vec<_> = rs
             .iter()
             .cloned()
@@ -269,7 +280,7 @@ impl CustomOp3 for LstmSeq {
                     M::rows(&ph[s * h..], t * h),
                     M::rows(wt, g4),
                     true,
-                    1,
+                    gt,
                 );
                 for r in 0..nb {
                     let i = r * t + s;
@@ -309,7 +320,7 @@ impl CustomOp3 for LstmSeq {
         };
         let g4 = 4 * h;
         let mut dgx = zeros(b * t * g4);
-        let np = row_parts(4 * b * t * g4 * h, b);
+        let (np, gt) = row_parts(4 * b * t * g4 * h, b);
         with_values(w, "lstm", |w| {
             with_values(dy, "lstm", |dy| {
                 let rs = ranges(b, np);
@@ -345,7 +356,7 @@ impl CustomOp3 for LstmSeq {
                                     M::rows(&da[s * g4..], t * g4),
                                     M::rows(w, h),
                                     false,
-                                    1,
+                                    gt,
                                 );
                             }
                         }

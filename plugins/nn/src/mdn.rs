@@ -60,8 +60,8 @@ impl MixtureNll {
         Ok((n, l))
     }
 
-    /// One row: writes `t_k` into `t` and returns the loss.
-    fn row(&self, p: &[f32], z: &[f32], t: &mut [f32]) -> f32 {
+    /// One row: writes `t_k` into `t` and returns the loss and the logits' log-sum-exp.
+    fn row(&self, p: &[f32], z: &[f32], t: &mut [f32]) -> (f32, f32) {
         let (k, l) = (self.k, z.len());
         let (a, rest) = p.split_at(k);
         let (mu, s) = rest.split_at(k * l);
@@ -76,7 +76,44 @@ impl MixtureNll {
             }
             t[j] = c - l as f32 * HALF_LOG_2PI + a[j] - lse_a;
         }
-        -log_sum_exp(t)
+        (-log_sum_exp(t), lse_a)
+    }
+
+    /// One row's gradients, the loss's scaled by `gi`: into `dp` (the row's `K + 2KL`
+    /// parameters) and, when given, added into `dz` (`L`). `t` is scratch of `K` values.
+    fn row_grad(&self, p: &[f32], z: &[f32], gi: f32, t: &mut [f32], dp: &mut [f32], mut dz: Option<&mut [f32]>) {
+        let (k, l) = (self.k, z.len());
+        let (loss, lse_a) = self.row(p, z, t);
+        // -loss = logsumexp(t): responsibilities w_k = e^(t_k + loss).
+        let (a, rest) = p.split_at(k);
+        let (mu, s) = rest.split_at(k * l);
+        let (da, drest) = dp.split_at_mut(k);
+        let (dmu, ds) = drest.split_at_mut(k * l);
+        for j in 0..k {
+            let resp = exp0(t[j] + loss);
+            da[j] = gi * (exp0(a[j] - lse_a) - resp);
+            for d in 0..l {
+                let e = j * l + d;
+                let inside = s[e] > self.lo && s[e] < self.hi;
+                let ls = s[e].clamp(self.lo, self.hi);
+                let inv_sigma = exp(-ls);
+                let x = (z[d] - mu[e]) * inv_sigma;
+                dmu[e] = -gi * resp * x * inv_sigma;
+                ds[e] = if inside { -gi * resp * (x * x - 1.0) } else { 0.0 };
+                if let Some(dz) = dz.as_deref_mut() {
+                    dz[d] += gi * resp * x * inv_sigma;
+                }
+            }
+        }
+    }
+}
+
+/// Sets gradients smaller than [`FLUSH`] to 0.
+fn flush(v: &mut [f32]) {
+    for v in v {
+        if v.abs() < FLUSH {
+            *v = 0.0;
+        }
     }
 }
 
@@ -91,7 +128,7 @@ impl CustomOp2 for MixtureNll {
         let w = self.k * (1 + 2 * l);
         let mut t = vec![0f32; self.k];
         let out = (0..n)
-            .map(|i| self.row(&p[i * w..][..w], &z[i * l..][..l], &mut t))
+            .map(|i| self.row(&p[i * w..][..w], &z[i * l..][..l], &mut t).0)
             .collect();
         Ok((CpuStorage::F32(out), Shape::from(n)))
     }
@@ -108,37 +145,12 @@ impl CustomOp2 for MixtureNll {
                     let mut dz = vec![0f32; if want_z { n * l } else { 0 }];
                     let mut t = vec![0f32; k];
                     for i in 0..n {
-                        let (p, z, gi) = (&p[i * w..][..w], &zv[i * l..][..l], g[i]);
-                        let loss = self.row(p, z, &mut t);
-                        // -loss = logsumexp(t): responsibilities w_k = e^(t_k + loss).
-                        let (a, rest) = p.split_at(k);
-                        let (mu, s) = rest.split_at(k * l);
-                        let lse_a = log_sum_exp(a);
-                        let drow = &mut dp[i * w..][..w];
-                        let (da, drest) = drow.split_at_mut(k);
-                        let (dmu, ds) = drest.split_at_mut(k * l);
-                        for j in 0..k {
-                            let resp = exp0(t[j] + loss);
-                            da[j] = gi * (exp0(a[j] - lse_a) - resp);
-                            for d in 0..l {
-                                let e = j * l + d;
-                                let inside = s[e] > self.lo && s[e] < self.hi;
-                                let ls = s[e].clamp(self.lo, self.hi);
-                                let inv_sigma = exp(-ls);
-                                let x = (z[d] - mu[e]) * inv_sigma;
-                                dmu[e] = -gi * resp * x * inv_sigma;
-                                ds[e] = if inside { -gi * resp * (x * x - 1.0) } else { 0.0 };
-                                if want_z {
-                                    dz[i * l + d] += gi * resp * x * inv_sigma;
-                                }
-                            }
-                        }
+                        let dzi = want_z.then(|| &mut dz[i * l..][..l]);
+                        let (p, z) = (&p[i * w..][..w], &zv[i * l..][..l]);
+                        self.row_grad(p, z, g[i], &mut t, &mut dp[i * w..][..w], dzi);
                     }
-                    for v in dp.iter_mut().chain(dz.iter_mut()) {
-                        if v.abs() < FLUSH {
-                            *v = 0.0;
-                        }
-                    }
+                    flush(&mut dp);
+                    flush(&mut dz);
                     (dp, dz)
                 })
             })
@@ -150,5 +162,90 @@ impl CustomOp2 for MixtureNll {
             None
         };
         Ok((params.track_op().then_some(dp), dz))
+    }
+}
+
+/// The whole loss of a world model's recurrent head as one op: `(y [N, K + 2KL + 2],
+/// targets [N, L + 2])` to `[3]`, the means over the rows of the mixture negative
+/// log-likelihood per latent dimension, of the reward's squared error and of the done
+/// logit's logistic loss. Per row, `y` holds the mixture's parameters (as [`MixtureNll`]
+/// reads them), then the predicted reward and the done logit; the targets are the next
+/// latent `z`, then the reward `r` and the done flag `d`. Gradients flow to `y` only.
+pub(crate) struct MdnRnnLoss {
+    pub mdn: MixtureNll,
+}
+
+/// `ln(1 + e^-|x|)`, the smooth part of the logistic loss.
+fn softplus_neg_abs(x: f32) -> f32 {
+    (-x.abs()).exp().ln_1p()
+}
+
+impl MdnRnnLoss {
+    /// `(N, L)` of a call, checked.
+    fn dims(&self, y: &Shape, targets: &Shape) -> Result<(usize, usize)> {
+        let (n, w) = y.dims2()?;
+        let (nt, lt) = targets.dims2()?;
+        let k = self.mdn.k;
+        if n != nt || lt < 2 || k == 0 || w != k * (1 + 2 * (lt - 2)) + 2 {
+            bail!(
+                "mdn_rnn_loss: head outputs {y:?} and targets {targets:?} do not fit {k} components (expected [N, K + 2KL + 2] and [N, L + 2])"
+            )
+        }
+        Ok((n, lt - 2))
+    }
+}
+
+impl CustomOp2 for MdnRnnLoss {
+    fn name(&self) -> &'static str {
+        "wm-nn-mdn-rnn-loss"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, l) = self.dims(l1.shape(), l2.shape())?;
+        let (y, tg) = (slice(s1, l1, "mdn_rnn_loss")?, slice(s2, l2, "mdn_rnn_loss")?);
+        let (w, wt) = (self.mdn.k * (1 + 2 * l), l + 2);
+        let mut t = vec![0f32; self.mdn.k];
+        let (mut nll, mut se, mut bce) = (0f64, 0f64, 0f64);
+        for i in 0..n {
+            let (yi, ti) = (&y[i * (w + 2)..][..w + 2], &tg[i * wt..][..wt]);
+            nll += self.mdn.row(&yi[..w], &ti[..l], &mut t).0 as f64;
+            let dr = yi[w] - ti[l];
+            se += (dr * dr) as f64;
+            let (x, d) = (yi[w + 1], ti[l + 1]);
+            bce += (x.max(0.0) - x * d + softplus_neg_abs(x)) as f64;
+        }
+        let nn = n.max(1) as f64;
+        let out = vec![(nll / nn / l as f64) as f32, (se / nn) as f32, (bce / nn) as f32];
+        Ok((CpuStorage::F32(out), Shape::from(3)))
+    }
+
+    fn bwd(&self, y: &Tensor, targets: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, l) = self.dims(y.shape(), targets.shape())?;
+        if !y.track_op() {
+            return Ok((None, None));
+        }
+        let (w, wt) = (self.mdn.k * (1 + 2 * l), l + 2);
+        let op = "mdn_rnn_loss";
+        let dy = crate::ops::with_values(y, op, |yv| {
+            crate::ops::with_values(targets, op, |tg| {
+                crate::ops::with_values(g, op, |g| {
+                    let nn = n.max(1) as f32;
+                    let (g_nll, g_se, g_bce) = (g[0] / (nn * l as f32), g[1] / nn, g[2] / nn);
+                    let mut dy = vec![0f32; n * (w + 2)];
+                    let mut t = vec![0f32; self.mdn.k];
+                    for i in 0..n {
+                        let (yi, ti) = (&yv[i * (w + 2)..][..w + 2], &tg[i * wt..][..wt]);
+                        let di = &mut dy[i * (w + 2)..][..w + 2];
+                        self.mdn.row_grad(&yi[..w], &ti[..l], g_nll, &mut t, &mut di[..w], None);
+                        di[w] = g_se * 2.0 * (yi[w] - ti[l]);
+                        let x = yi[w + 1];
+                        di[w + 1] = g_bce * (crate::simd::sigmoid(x) - ti[l + 1]);
+                    }
+                    flush(&mut dy);
+                    dy
+                })
+            })
+        })???;
+        Ok((Some(Tensor::from_vec(dy, y.shape(), y.device())?), None))
     }
 }

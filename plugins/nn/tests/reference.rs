@@ -547,6 +547,145 @@ fn mixture_nll_matches_candle() {
     assert!(e.contains("do not fit"), "{e}");
 }
 
+#[test]
+fn linear_matches_candle() {
+    // (N, I, O, bias, x is a variable): sizes around the GEMM tiles and one large enough for
+    // several threads.
+    for (case, &(n, i, o, bias, x_grad)) in [
+        (1usize, 1usize, 1usize, true, true),
+        (7, 13, 5, false, true),
+        (512, 256, 327, true, false),
+        (33, 1024, 32, true, true),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let run = |backend: Backend| {
+            let mut rng = ChaCha8Rng::seed_from_u64(70 + case as u64);
+            let x = Var::from_tensor(&randn(&mut rng, &[n, i])).unwrap();
+            let w = Var::from_tensor(&randn(&mut rng, &[o, i])).unwrap();
+            let b = Var::from_tensor(&randn(&mut rng, &[o])).unwrap();
+            let xin = if x_grad {
+                x.as_tensor().clone()
+            } else {
+                x.as_tensor().detach()
+            };
+            let y = wm_nn::linear(&xin, w.as_tensor(), bias.then_some(b.as_tensor()), backend).unwrap();
+            assert_eq!(y.dims(), [n, o]);
+            let r = randn(&mut rng, &[n, o]);
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            assert_eq!(
+                g.get(&x).is_some(),
+                x_grad,
+                "case {case}: input gradient only for a variable"
+            );
+            assert_eq!(g.get(&b).is_some(), bias, "case {case}: bias gradient only with a bias");
+            let dw = g.get(&w).unwrap().clone();
+            let db = g.get(&b).cloned();
+            let dx = g.get(&x).cloned();
+            (y, dw, db, dx)
+        };
+        let (got, want) = (run(Backend::Fast), run(Backend::Candle));
+        close_op(
+            &format!("case {case}"),
+            &(got.0, got.1, got.2),
+            &(want.0, want.1, want.2),
+            1e-4,
+        );
+        if let (Some(a), Some(b)) = (&got.3, &want.3) {
+            close(&format!("case {case} input gradient"), a, b, 1e-4);
+        }
+    }
+    let x = Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
+    let w = Tensor::zeros((4, 5), DType::F32, &Device::Cpu).unwrap();
+    let e = wm_nn::linear(&x, &w, None, Backend::Fast).unwrap_err().to_string();
+    assert!(e.contains("do not fit"), "{e}");
+}
+
+#[test]
+fn mdn_rnn_loss_matches_candle() {
+    // (N, K, L, targets are variables): the last takes the candle path on both sides, and
+    // must still give the targets' gradients.
+    for (case, &(n, k, l, t_grad)) in [(512usize, 5usize, 32usize, false), (3, 1, 3, false), (9, 4, 5, true)]
+        .iter()
+        .enumerate()
+    {
+        let w = k * (1 + 2 * l) + 2;
+        let run = |backend: Backend| {
+            let mut rng = ChaCha8Rng::seed_from_u64(80 + case as u64);
+            // Log-sigmas spread over [-9, 5], so some fall outside the clamp range [-7, 3];
+            // done logits over [-12, 12].
+            let mut v = values(&randn(&mut rng, &[n, w]));
+            for row in v.chunks_exact_mut(w) {
+                for s in &mut row[k + k * l..w - 2] {
+                    *s = *s * 7.0 - 2.0;
+                }
+                row[w - 1] *= 12.0;
+            }
+            let y = Var::from_tensor(&Tensor::from_vec(v, (n, w), &Device::Cpu).unwrap()).unwrap();
+            let z = Var::from_tensor(&(randn(&mut rng, &[n, l]) * 2.0).unwrap()).unwrap();
+            let r = randn(&mut rng, &[n]);
+            let d = Tensor::from_vec(
+                (0..n).map(|_| f32::from(rng.random::<bool>())).collect::<Vec<_>>(),
+                n,
+                &Device::Cpu,
+            )
+            .unwrap();
+            let zin = if t_grad {
+                z.as_tensor().clone()
+            } else {
+                z.as_tensor().detach()
+            };
+            let out = wm_nn::mdn_rnn_loss(y.as_tensor(), &zin, &r, &d, k, (-7.0, 3.0), backend).unwrap();
+            assert_eq!(out.dims(), [3]);
+            // Weights that tell the three parts' gradients apart.
+            let mix = Tensor::new(&[1.0f32, 0.5, 2.0], &Device::Cpu).unwrap();
+            let g = (&out * &mix).unwrap().sum_all().unwrap().backward().unwrap();
+            let dz = g.get(&z).cloned();
+            assert_eq!(dz.is_some(), t_grad, "case {case}: target gradients only for variables");
+            (out, g.get(&y).unwrap().clone(), dz)
+        };
+        let (got, want) = (run(Backend::Fast), run(Backend::Candle));
+        close_op(&format!("case {case}"), &got, &want, 1e-4);
+        // The mixture's gradients (up to 1e6 where sigma is e^-7) would hide errors in the
+        // reward and done columns: those are compared on their own scale too.
+        let cols = |t: &Tensor, at: usize| t.narrow(1, at, 1).unwrap();
+        for (at, what) in [(w - 2, "reward"), (w - 1, "done")] {
+            close(
+                &format!("case {case} {what} gradient"),
+                &cols(&got.1, at),
+                &cols(&want.1, at),
+                1e-4,
+            );
+        }
+    }
+    // Its parts are the per-row losses' means.
+    let mut rng = ChaCha8Rng::seed_from_u64(89);
+    let (n, k, l) = (6, 2, 3);
+    let y = randn(&mut rng, &[n, k * (1 + 2 * l) + 2]);
+    let (z, r) = (randn(&mut rng, &[n, l]), randn(&mut rng, &[n]));
+    let d = Tensor::zeros(n, DType::F32, &Device::Cpu).unwrap();
+    let out = values(&wm_nn::mdn_rnn_loss(&y, &z, &r, &d, k, (-7.0, 3.0), Backend::Fast).unwrap());
+    let p = y.narrow(1, 0, k * (1 + 2 * l)).unwrap();
+    let nll = values(&wm_nn::mixture_nll(&p, &z, k, (-7.0, 3.0), Backend::Fast).unwrap());
+    let want = nll.iter().sum::<f32>() / n as f32 / l as f32;
+    assert!(
+        (out[0] - want).abs() < 1e-5 * want.abs().max(1.0),
+        "{} vs {want}",
+        out[0]
+    );
+    let yv = values(&y);
+    let rv = values(&r);
+    let se: f32 = (0..n)
+        .map(|i| (yv[i * (k * (1 + 2 * l) + 2) + k * (1 + 2 * l)] - rv[i]).powi(2))
+        .sum();
+    assert!((out[1] - se / n as f32).abs() < 1e-5, "{} vs {}", out[1], se / n as f32);
+    let e = wm_nn::mdn_rnn_loss(&y, &z, &r, &d, 3, (-7.0, 3.0), Backend::Fast)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("do not fit"), "{e}");
+}
+
 /// Outputs and gradients (of `sum(h * r1)`) of an LSTM over a sequence.
 fn lstm_run(dims: (usize, usize, usize, usize), with_keep: bool, backend: Backend, seed: u64) -> Vec<(String, Tensor)> {
     let (b, t, i, h) = dims;

@@ -31,7 +31,7 @@ pub mod model;
 pub mod params;
 
 use candle_core::{DType as CDType, Device, Tensor as CTensor};
-use model::{Backend, Lstm, MdnHead, Vae, mixture_nll};
+use model::{Backend, Lstm, MdnHead, Vae};
 use params::{Adam, Params, ce, init_rng};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -178,7 +178,7 @@ impl VaeMdnRnn {
         let k = cfg.kernels;
         let vae = Vae::new(&mut params, &mut rng, channels, size, cfg.latent_dim, k)?;
         let lstm = Lstm::new(&mut params, &mut rng, cfg.latent_dim + action_width, cfg.hidden, k)?;
-        let head = MdnHead::new(&mut params, &mut rng, cfg.hidden, cfg.mixtures, cfg.latent_dim)?;
+        let head = MdnHead::new(&mut params, &mut rng, cfg.hidden, cfg.mixtures, cfg.latent_dim, k)?;
         let clip = Some(cfg.grad_clip).filter(|c| *c > 0.0);
         let vae_opt = Adam::new(params.with_prefix("vae."), cfg.vae_lr, 0.0, clip, k)?;
         let rnn_opt = Adam::new(params.with_prefix("rnn."), cfg.rnn_lr, 0.0, clip, k)?;
@@ -356,22 +356,18 @@ impl VaeMdnRnn {
         // A finished episode does not leak its memory into the next one.
         let keep = (1.0 - d).map_err(ce)?;
         let h = self.lstm.sequence(&x, &keep)?;
-        let out = self.head.forward(&h.reshape((b * t, self.cfg.hidden)).map_err(ce)?)?;
+        let h = h.reshape((b * t, self.cfg.hidden)).map_err(ce)?;
         let target = z.narrow(1, 1, t).map_err(ce)?.reshape((b * t, l)).map_err(ce)?;
-        let nll = mixture_nll(&out, &target, self.cfg.kernels)?;
         let r = r.reshape(b * t).map_err(ce)?;
         let d = d.reshape(b * t).map_err(ce)?;
-        let rmse = (out.reward - &r).map_err(ce)?.sqr().map_err(ce)?;
-        let dbce = bce_with_logits(&out.done_logit, &d)?;
-        let nll = (nll.mean_all().map_err(ce)? / self.cfg.latent_dim as f64).map_err(ce)?;
-        let rmse = rmse.mean_all().map_err(ce)?;
-        let dbce = dbce.mean_all().map_err(ce)?;
-        let loss = ((&nll + &rmse).map_err(ce)? + &dbce).map_err(ce)?;
-        let s = |t: &CTensor| t.to_scalar::<f32>().map(|v| v as f64).map_err(ce);
+        // [nll per dimension, reward squared error, done logistic loss], each a mean.
+        let losses = self.head.loss(&h, &target, &r, &d)?;
+        let loss = losses.sum_all().map_err(ce)?;
+        let v = losses.to_vec1::<f32>().map_err(ce)?;
         let mut m = Metrics::from([
-            ("rnn/nll_per_dim".to_string(), s(&nll)?),
-            ("rnn/reward_mse".to_string(), s(&rmse)?),
-            ("rnn/done_bce".to_string(), s(&dbce)?),
+            ("rnn/nll_per_dim".to_string(), v[0] as f64),
+            ("rnn/reward_mse".to_string(), v[1] as f64),
+            ("rnn/done_bce".to_string(), v[2] as f64),
         ]);
         if update {
             let norm = self.rnn_opt.step(&loss.backward().map_err(ce)?)?;
@@ -390,17 +386,6 @@ impl VaeMdnRnn {
             ("action_width", self.action_width as f32),
         ]
     }
-}
-
-/// Numerically stable logistic loss: `max(x, 0) - x y + log(1 + exp(-|x|))`.
-fn bce_with_logits(x: &CTensor, y: &CTensor) -> Result<CTensor> {
-    let pos = x.relu().map_err(ce)?;
-    let xy = (x * y).map_err(ce)?;
-    let soft = (x.abs().map_err(ce)?.neg().map_err(ce)?.exp().map_err(ce)? + 1.0)
-        .map_err(ce)?
-        .log()
-        .map_err(ce)?;
-    ((pos - xy).map_err(ce)? + soft).map_err(ce)
 }
 
 impl WorldModel for VaeMdnRnn {

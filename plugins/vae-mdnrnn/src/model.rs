@@ -86,23 +86,28 @@ impl Conv {
 pub struct Dense {
     w: Tensor,
     b: Tensor,
+    backend: Backend,
 }
 
 impl Dense {
     /// `Linear(n_in, n_out)`, PyTorch's default initialisation.
-    pub fn new(p: &mut Params, rng: &mut ChaCha8Rng, name: &str, n_in: usize, n_out: usize) -> Result<Self> {
+    pub fn new(
+        p: &mut Params,
+        rng: &mut ChaCha8Rng,
+        name: &str,
+        n_in: usize,
+        n_out: usize,
+        backend: Backend,
+    ) -> Result<Self> {
         let bound = 1.0 / (n_in as f64).sqrt();
         let w = p.uniform(rng, &format!("{name}.weight"), &[n_out, n_in], bound)?;
         let b = p.uniform(rng, &format!("{name}.bias"), &[n_out], bound)?;
-        Ok(Dense { w, b })
+        Ok(Dense { w, b, backend })
     }
 
     /// `[B, n_in] -> [B, n_out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.matmul(&self.w.t().map_err(ce)?)
-            .map_err(ce)?
-            .broadcast_add(&self.b)
-            .map_err(ce)
+        wm_nn::linear(x, &self.w, Some(&self.b), self.backend).map_err(ce)
     }
 }
 
@@ -160,9 +165,9 @@ impl Vae {
         }
         let last = sizes[4];
         let flat = 256 * last * last;
-        let mu = Dense::new(p, rng, "vae.mu", flat, latent)?;
-        let logsigma = Dense::new(p, rng, "vae.logsigma", flat, latent)?;
-        let dec_in = Dense::new(p, rng, "vae.dec_in", latent, flat)?;
+        let mu = Dense::new(p, rng, "vae.mu", flat, latent, backend)?;
+        let logsigma = Dense::new(p, rng, "vae.logsigma", flat, latent, backend)?;
+        let dec_in = Dense::new(p, rng, "vae.dec_in", latent, flat, backend)?;
         let mut dec = Vec::new();
         let outs = [128, 64, 32, channels];
         let mut c_in = 256;
@@ -300,6 +305,7 @@ pub struct MdnHead {
     pub k: usize,
     /// Latent size.
     pub l: usize,
+    backend: Backend,
 }
 
 /// The head's outputs for a batch.
@@ -321,12 +327,29 @@ pub struct MdnOut {
 
 impl MdnHead {
     /// A head for `k` components over `l` dimensions.
-    pub fn new(p: &mut Params, rng: &mut ChaCha8Rng, hidden: usize, k: usize, l: usize) -> Result<Self> {
+    pub fn new(
+        p: &mut Params,
+        rng: &mut ChaCha8Rng,
+        hidden: usize,
+        k: usize,
+        l: usize,
+        backend: Backend,
+    ) -> Result<Self> {
         Ok(MdnHead {
-            out: Dense::new(p, rng, "rnn.head", hidden, k + 2 * k * l + 2)?,
+            out: Dense::new(p, rng, "rnn.head", hidden, k + 2 * k * l + 2, backend)?,
             k,
             l,
+            backend,
         })
+    }
+
+    /// The training losses of hidden states `h [N, H]` against the next latents `z [N, L]`,
+    /// rewards `r [N]` and done flags `d [N]`: `[3]`, the means of the mixture negative
+    /// log-likelihood per dimension, of the squared reward error and of the done logit's
+    /// logistic loss (see [`wm_nn::mdn_rnn_loss`]; one op on the fast kernels).
+    pub fn loss(&self, h: &Tensor, z: &Tensor, r: &Tensor, d: &Tensor) -> Result<Tensor> {
+        let y = self.out.forward(h)?;
+        wm_nn::mdn_rnn_loss(&y, z, r, d, self.k, LOGSIGMA_RANGE, self.backend).map_err(ce)
     }
 
     /// Applies the head.

@@ -1,4 +1,5 @@
 use super::*;
+use crate::model::mixture_nll;
 use wm_core::check::check_world_model;
 
 fn ctx(action_space: Space) -> WorldModelContext {
