@@ -10,7 +10,7 @@
 //! inside the clamp (0 outside), `d/dz_d = sum_k w_k x_kd / sigma_kd`.
 
 use crate::ops::slice;
-use crate::simd::exp;
+use crate::simd::{dispatch, exp};
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, bail};
 
 /// `0.5 * ln(2 pi)`.
@@ -38,6 +38,7 @@ fn exp0(x: f32) -> f32 {
 const FLUSH: f32 = 1e-30;
 
 /// `max + ln sum exp(v - max)` of `v`.
+#[inline(always)]
 fn log_sum_exp(v: &[f32]) -> f32 {
     let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     if !m.is_finite() {
@@ -62,46 +63,94 @@ impl MixtureNll {
 
     /// One row: writes `t_k` into `t` and returns the loss and the logits' log-sum-exp.
     fn row(&self, p: &[f32], z: &[f32], t: &mut [f32]) -> (f32, f32) {
-        let (k, l) = (self.k, z.len());
-        let (a, rest) = p.split_at(k);
-        let (mu, s) = rest.split_at(k * l);
-        let lse_a = log_sum_exp(a);
-        for j in 0..k {
-            let (mu, s) = (&mu[j * l..][..l], &s[j * l..][..l]);
-            let mut c = 0f32;
-            for d in 0..l {
-                let ls = s[d].clamp(self.lo, self.hi);
-                let x = (z[d] - mu[d]) * exp(-ls);
-                c += -0.5 * x * x - ls;
-            }
-            t[j] = c - l as f32 * HALF_LOG_2PI + a[j] - lse_a;
-        }
-        (-log_sum_exp(t), lse_a)
+        row_fwd(self.k, self.lo, self.hi, p, z, t)
     }
 
     /// One row's gradients, the loss's scaled by `gi`: into `dp` (the row's `K + 2KL`
     /// parameters) and, when given, added into `dz` (`L`). `t` is scratch of `K` values.
-    fn row_grad(&self, p: &[f32], z: &[f32], gi: f32, t: &mut [f32], dp: &mut [f32], mut dz: Option<&mut [f32]>) {
-        let (k, l) = (self.k, z.len());
-        let (loss, lse_a) = self.row(p, z, t);
+    fn row_grad(&self, p: &[f32], z: &[f32], gi: f32, t: &mut [f32], dp: &mut [f32], dz: Option<&mut [f32]>) {
+        row_bwd(self.k, self.lo, self.hi, p, z, gi, t, dp, dz)
+    }
+}
+
+/// Lanes of the per-component sums: 8 partial sums (one AVX2 register), added at the end.
+const LANES: usize = 8;
+
+dispatch! {
+    /// [`MixtureNll::row`], compiled per instruction set: the sum over the dimensions runs
+    /// in [`LANES`] partial sums so that it vectorises.
+    fn row_fwd(k: usize, lo: f32, hi: f32, p: &[f32], z: &[f32], t: &mut [f32]) -> (f32, f32) {
+        let l = z.len();
+        let (a, rest) = p.split_at(k);
+        let (mu, s) = rest.split_at(k * l);
+        let lse_a = log_sum_exp(a);
+        let term = |z: f32, mu: f32, s: f32| {
+            let ls = s.clamp(lo, hi);
+            let x = (z - mu) * exp(-ls);
+            -0.5 * x * x - ls
+        };
+        for j in 0..k {
+            let (mu, s) = (&mu[j * l..][..l], &s[j * l..][..l]);
+            let mut acc = [0f32; LANES];
+            let (zc, mc, sc) = (z.chunks_exact(LANES), mu.chunks_exact(LANES), s.chunks_exact(LANES));
+            let full = l - zc.remainder().len();
+            for ((zc, mc), sc) in zc.zip(mc).zip(sc) {
+                let (zc, mc, sc): (&[f32; LANES], &[f32; LANES], &[f32; LANES]) =
+                    (zc.try_into().expect("lanes"), mc.try_into().expect("lanes"), sc.try_into().expect("lanes"));
+                for q in 0..LANES {
+                    acc[q] += term(zc[q], mc[q], sc[q]);
+                }
+            }
+            let mut sum = acc.iter().sum::<f32>();
+            for d in full..l {
+                sum += term(z[d], mu[d], s[d]);
+            }
+            t[j] = sum - l as f32 * HALF_LOG_2PI + a[j] - lse_a;
+        }
+        (-log_sum_exp(t), lse_a)
+    }
+}
+
+dispatch! {
+    /// [`MixtureNll::row_grad`], compiled per instruction set.
+    #[allow(clippy::too_many_arguments)]
+    fn row_bwd(
+        k: usize,
+        lo: f32,
+        hi: f32,
+        p: &[f32],
+        z: &[f32],
+        gi: f32,
+        t: &mut [f32],
+        dp: &mut [f32],
+        dz: Option<&mut [f32]>,
+    ) {
+        let l = z.len();
+        let (loss, lse_a) = row_fwd(k, lo, hi, p, z, t);
         // -loss = logsumexp(t): responsibilities w_k = e^(t_k + loss).
         let (a, rest) = p.split_at(k);
         let (mu, s) = rest.split_at(k * l);
         let (da, drest) = dp.split_at_mut(k);
         let (dmu, ds) = drest.split_at_mut(k * l);
+        let mut dz = dz;
         for j in 0..k {
             let resp = exp0(t[j] + loss);
             da[j] = gi * (exp0(a[j] - lse_a) - resp);
+            let (mu, s) = (&mu[j * l..][..l], &s[j * l..][..l]);
+            let (dmu, ds) = (&mut dmu[j * l..][..l], &mut ds[j * l..][..l]);
+            let gr = gi * resp;
             for d in 0..l {
-                let e = j * l + d;
-                let inside = s[e] > self.lo && s[e] < self.hi;
-                let ls = s[e].clamp(self.lo, self.hi);
+                let inside = s[d] > lo && s[d] < hi;
+                let ls = s[d].clamp(lo, hi);
                 let inv_sigma = exp(-ls);
-                let x = (z[d] - mu[e]) * inv_sigma;
-                dmu[e] = -gi * resp * x * inv_sigma;
-                ds[e] = if inside { -gi * resp * (x * x - 1.0) } else { 0.0 };
-                if let Some(dz) = dz.as_deref_mut() {
-                    dz[d] += gi * resp * x * inv_sigma;
+                let x = (z[d] - mu[d]) * inv_sigma;
+                dmu[d] = -gr * x * inv_sigma;
+                ds[d] = if inside { -gr * (x * x - 1.0) } else { 0.0 };
+            }
+            if let Some(dz) = dz.as_deref_mut() {
+                for d in 0..l {
+                    let inv_sigma = exp(-s[d].clamp(lo, hi));
+                    dz[d] += gr * (z[d] - mu[d]) * inv_sigma * inv_sigma;
                 }
             }
         }
