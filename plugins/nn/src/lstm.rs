@@ -99,9 +99,9 @@ fn gemm_threads(flops: usize) -> usize {
     if flops < MIN_PARALLEL_FLOPS { 1 } else { threads() }
 }
 
-/// Fewest batch rows a part gets: the GEMM microkernels are 6 rows of the batch wide, so a
-/// part of 8 rows runs a 6-wide and a 2-wide tile per step (2 threads over a batch of 16 were
-/// no faster than one).
+/// Fewest batch rows a part gets: the `gemm` crate's AVX2 microkernels are 6 rows of the
+/// batch wide, so a part of 8 rows runs a 6-wide and a 2-wide tile per step (2 threads over a
+/// batch of 16 were no faster than one, on AVX2 and on AVX-512 alike).
 const MIN_PART_ROWS: usize = 12;
 
 /// How to share a recurrence over `rows` batch rows: `(parts, threads per step GEMM)`. One
