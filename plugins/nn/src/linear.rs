@@ -4,17 +4,12 @@
 //! between.
 
 use crate::gemm::{M, gemm};
-use crate::ops::{slice, with_values};
-use crate::par::{MIN_PARALLEL_FLOPS, threads};
+use crate::ops::{column_sums, slice, with_values};
+use crate::par::gemm_threads;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
 /// The op: `(x [N, I], w [O, I], b [O])` to `y [N, O]`.
 pub(crate) struct Linear;
-
-/// Threads for a GEMM of `flops`.
-fn gemm_threads(flops: usize) -> usize {
-    if flops < MIN_PARALLEL_FLOPS { 1 } else { threads() }
-}
 
 /// `(N, I, O)` of a call, checked.
 fn dims(x: &Shape, w: &Shape, b: &Shape) -> Result<(usize, usize, usize)> {
@@ -94,11 +89,7 @@ impl CustomOp3 for Linear {
                 None
             };
             let db = if b.track_op() {
-                let mut db = vec![0f64; o];
-                for row in g.chunks_exact(o) {
-                    db.iter_mut().zip(row).for_each(|(d, &v)| *d += v as f64);
-                }
-                let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
+                let db: Vec<f32> = column_sums(g, o).into_iter().map(|v| v as f32).collect();
                 Some(Tensor::from_vec(db, o, b.device())?)
             } else {
                 None

@@ -17,8 +17,8 @@
 //! gradient.
 
 use crate::gemm::{M, gemm};
-use crate::ops::{slice, with_values};
-use crate::par::{MIN_PARALLEL_FLOPS, ranges, run_all, split_by_ranges, threads, with_scratch, zeros};
+use crate::ops::{column_sums, slice, with_values};
+use crate::par::{MIN_PARALLEL_FLOPS, gemm_threads, ranges, run_all, split_by_ranges, threads, with_scratch, zeros};
 use crate::simd::{dispatch, sigmoid, tanh};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 use std::sync::{Arc, Mutex};
@@ -92,11 +92,6 @@ impl LstmSeq {
         }
         Ok((b, t, i, h))
     }
-}
-
-/// Threads for a one-off GEMM of `flops` (all of them unless it is small).
-fn gemm_threads(flops: usize) -> usize {
-    if flops < MIN_PARALLEL_FLOPS { 1 } else { threads() }
 }
 
 /// Fewest batch rows a part gets: the `gemm` crate's AVX2 microkernels are 6 rows of the
@@ -397,11 +392,7 @@ impl CustomOp3 for LstmSeq {
                     gemm_threads(2 * b * t * g4 * ni),
                 )
             })?;
-            let mut db = vec![0f64; g4];
-            for row in dgx.chunks_exact(g4) {
-                db.iter_mut().zip(row).for_each(|(d, &v)| *d += v as f64);
-            }
-            for (row, d) in dwib.chunks_exact_mut(ni + 1).zip(db) {
+            for (row, d) in dwib.chunks_exact_mut(ni + 1).zip(column_sums(&dgx, g4)) {
                 row[ni] = d as f32;
             }
             Some(Tensor::from_vec(dwib, (g4, ni + 1), wib.device())?)

@@ -27,6 +27,15 @@ pub(crate) fn with_values<R>(t: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> R) 
     Ok(f(slice(s, l, op)?))
 }
 
+/// The sums of the columns of a row-major matrix `width` wide (in f64): a bias's gradient.
+pub(crate) fn column_sums(m: &[f32], width: usize) -> Vec<f64> {
+    let mut sums = vec![0f64; width];
+    for row in m.chunks_exact(width) {
+        sums.iter_mut().zip(row).for_each(|(d, &v)| *d += v as f64);
+    }
+    sums
+}
+
 fn tensor(v: Option<Vec<f32>>, like: &Tensor) -> Result<Option<Tensor>> {
     v.map(|v| Tensor::from_vec(v, like.shape(), like.device())).transpose()
 }

@@ -30,6 +30,11 @@ pub(crate) fn parts(flops: usize, items: usize) -> usize {
     }
 }
 
+/// Threads for a one-off GEMM of `flops` (all of them unless it is small).
+pub(crate) fn gemm_threads(flops: usize) -> usize {
+    if flops < MIN_PARALLEL_FLOPS { 1 } else { threads() }
+}
+
 /// How many threads work on `parts` parts.
 pub(crate) fn workers(parts: usize) -> usize {
     threads().min(parts).max(1)
