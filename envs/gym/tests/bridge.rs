@@ -82,6 +82,7 @@ fn check_observations(env: &mut Box<dyn Env>, expect: impl Fn(&Info) -> Vec<f64>
 
 #[test]
 fn box_spaces_convert_and_cast() {
+    let _serial = serial();
     let mut env = spaces_env("box_f64", "discrete");
     let spec = env.spec();
     let Space::Box(b) = &spec.observation_space else {
@@ -111,6 +112,7 @@ fn box_spaces_convert_and_cast() {
 
 #[test]
 fn discrete_and_multi_discrete_observations() {
+    let _serial = serial();
     let mut env = spaces_env("discrete", "discrete");
     assert_eq!(env.spec().observation_space, Space::Discrete { n: 7, start: -3 });
     check_observations(&mut env, |info| flat_list(&info["raw"]));
@@ -129,6 +131,7 @@ fn discrete_and_multi_discrete_observations() {
 
 #[test]
 fn dict_and_tuple_observations_flatten_like_gymnasium() {
+    let _serial = serial();
     let mut env = spaces_env("dict", "discrete");
     let spec = env.spec();
     // Sorted keys: angle (1), gear (one-hot 4), sensors (3 bytes, one-hots 2 + 3), velocity (2).
@@ -154,6 +157,7 @@ fn dict_and_tuple_observations_flatten_like_gymnasium() {
 
 #[test]
 fn unsupported_spaces_are_named() {
+    let _serial = serial();
     let e = make(
         "wm_test_envs:WmTest/Spaces-v0",
         json!({"kwargs": {"obs": "multi_binary"}}),
@@ -185,6 +189,7 @@ fn received(obs: &str, action_space: &str, action: Tensor) -> (Value, String, St
 
 #[test]
 fn actions_reach_python_in_the_env_dtype_and_shape() {
+    let _serial = serial();
     let (a, ty, _, _) = received("box_f64", "discrete", Tensor::scalar_i64(12));
     assert_eq!((a, ty.as_str()), (json!(12), "int"));
 
@@ -210,6 +215,7 @@ fn actions_reach_python_in_the_env_dtype_and_shape() {
 
 #[test]
 fn wrong_buffers_and_actions_are_errors_not_panics() {
+    let _serial = serial();
     let mut env = spaces_env("box_f64", "box_f32");
     let mut wrong = Tensor::zeros(DType::U8, &[2]);
     let e = env.reset(Some(0), &Info::new(), wrong.view_mut()).unwrap_err();
@@ -224,6 +230,7 @@ fn wrong_buffers_and_actions_are_errors_not_panics() {
 
 #[test]
 fn reset_options_and_render_cross() {
+    let _serial = serial();
     let mut env = spaces_env("box_f64", "discrete");
     let mut options = Info::new();
     options.insert("level".into(), json!(3));
@@ -254,6 +261,7 @@ fn rollout(env: &mut Box<dyn Env>, seed: u64, steps: usize) -> Vec<Tensor> {
 
 #[test]
 fn cartpole_is_deterministic_under_seeding() {
+    let _serial = serial();
     let mut a = make("CartPole-v1", json!({})).unwrap();
     let mut b = make("CartPole-v1", json!({})).unwrap();
     assert!(a.spec().deterministic);
@@ -278,6 +286,7 @@ fn cartpole_is_deterministic_under_seeding() {
 
 #[test]
 fn python_exception_in_step_carries_its_traceback_and_the_host_survives() {
+    let _serial = serial();
     let env = make("wm_test_envs:WmTest/Failing-v0", json!({"kwargs": {"fail_at": 3}})).unwrap();
     let mut env = EnvGuard::new(env).unwrap();
     let mut obs = env.spec_ref().observation_space.zeros();
@@ -307,6 +316,7 @@ fn python_exception_in_step_carries_its_traceback_and_the_host_survives() {
 
 #[test]
 fn unknown_ids_list_close_matches() {
+    let _serial = serial();
     let e = make("CartPol-v1", json!({})).err().unwrap().to_string();
     assert!(e.contains("unknown gymnasium id `CartPol-v1`"), "{e}");
     assert!(e.contains("Close matches: CartPole-v1"), "{e}");
@@ -316,6 +326,7 @@ fn unknown_ids_list_close_matches() {
 
 #[test]
 fn missing_modules_name_their_pip_package() {
+    let _serial = serial();
     let e = make("wm_test_envs:WmTest/NeedsBox2D-v0", json!({}))
         .err()
         .unwrap()
@@ -335,12 +346,26 @@ fn missing_modules_name_their_pip_package() {
 
 #[test]
 fn bad_python_setting_is_a_config_error() {
+    let _serial = serial();
     // The interpreter may already be set up by another test; either way a python path that
     // does not exist is refused and names the key.
     let e = make("CartPole-v1", json!({"python": "/nonexistent/venv"}))
         .err()
         .unwrap();
     assert!(matches!(&e, Error::Config { key, .. } if key == "python"), "{e}");
+}
+
+/// One test at a time: they share one interpreter, and gymnasium's envs share pygame's
+/// global state. An env's `close()` calls `pygame.quit()`, so another env resetting at that
+/// moment in another thread fails (`pygame.error: font not initialized`), and
+/// `CarRacing-v3` frames differ by 1 in a few pixels while another env runs beside it (two
+/// CarRacing instances in two Python threads do it in plain Python too; seen on an AMD EPYC
+/// machine). Each test holds this lock for as long as its envs live.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Takes [`SERIAL`] (a test that panicked still leaves it usable).
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn conformance(id: &str, extra: Value) {
@@ -352,6 +377,7 @@ fn conformance(id: &str, extra: Value) {
 
 #[test]
 fn conformance_cartpole() {
+    let _serial = serial();
     conformance("CartPole-v1", json!({}));
 }
 
@@ -359,6 +385,7 @@ fn conformance_cartpole() {
 /// determinism declared, which is what backs that list.
 #[test]
 fn conformance_known_deterministic_envs() {
+    let _serial = serial();
     for id in [
         "MountainCar-v0",
         "MountainCarContinuous-v0",
@@ -379,6 +406,7 @@ fn conformance_known_deterministic_envs() {
 /// Slow (about half a minute: gymnasium renders every CarRacing frame in Python).
 #[test]
 fn slow_conformance_carracing() {
+    let _serial = serial();
     let env = make("CarRacing-v3", json!({})).unwrap();
     let spec = env.spec();
     assert_eq!(
@@ -402,6 +430,7 @@ fn slow_conformance_carracing() {
 /// Slow (highway-env steps at about 20/s). Not declared deterministic.
 #[test]
 fn slow_conformance_highway_fast() {
+    let _serial = serial();
     let env = make("highway-fast-v0", json!({})).unwrap();
     assert!(!env.spec().deterministic);
     assert_eq!(env.spec().action_space, Space::discrete(5));
@@ -412,6 +441,7 @@ fn slow_conformance_highway_fast() {
 /// highway-env's `config` table is applied before the spaces are read.
 #[test]
 fn slow_highway_config_changes_the_spaces() {
+    let _serial = serial();
     let env = make(
         "highway-fast-v0",
         json!({"config": {"observation": {"type": "Kinematics", "vehicles_count": 7}, "action": {"type": "ContinuousAction"}}}),
