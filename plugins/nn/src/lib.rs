@@ -22,8 +22,11 @@
 //! GEMMs go through the `gemm` crate (what candle uses), which picks the widest SIMD the CPU
 //! has at run time (AVX-512 on the development machines); the element-wise loops here are
 //! compiled for AVX-512, AVX2 and the baseline and chosen the same way. Threads are rayon's
-//! global pool, so `RAYON_NUM_THREADS` sets them; an op splits its batch into one part per
-//! thread (the first part runs on the calling thread), and small ops run on one thread.
+//! global pool, so `RAYON_NUM_THREADS` sets them; an op splits its batch into parts that the
+//! threads pull (the calling thread among them), the LSTM splits its hidden units between the
+//! threads, which step through the sequence together, and small ops run on one thread. How
+//! the work is split depends on the number of threads, and so can the last bits of a sum;
+//! which thread runs which part does not (the same inputs and thread count give the same bits).
 //! Scratch buffers are kept per thread and reused: the kernels allocate only their outputs.
 
 mod adam;

@@ -2,15 +2,24 @@
 //! order i, f, g, o).
 //!
 //! The op takes `x [B, T, I]`, `[W_ih | bias] [4H, I + 1]` (the input weights with the bias
-//! as one more column) and `W_hh [4H, H]`. The input projection `x W_ih^T + bias` of every
-//! step is one GEMM at the start, and its gradients (of the weights, the bias and `x`) are
-//! GEMMs at the end of the backward: no tensor of pre-activations goes through candle's
-//! autograd. Its output is the hidden states `h [B, T, H]`; the cell states are kept in a
-//! shared [`Cells`] handle (constants: no gradient flows back through them). The batch
-//! rows are independent, so each thread runs the whole sequence for its share of the rows:
-//! one hand-off per op rather than one per step. The forward keeps the activated gates and
-//! the states it needs, and the backward (through time) reads them back; the weight gradient
-//! of `W_hh` is one GEMM over all steps at the end.
+//! as one more column) and `W_hh [4H, H]`. Its output is the hidden states `h [B, T, H]`; the
+//! cell states are kept in a shared [`Cells`] handle (constants: no gradient flows back
+//! through them).
+//!
+//! The hidden units are split into lanes, one per thread, that step through the sequence
+//! together (`par::lockstep`: one barrier per step, one hand-off per op). A lane owns the
+//! four gates of its units: each step it multiplies the whole previous hidden state by its
+//! columns of `W_hh^T` (its slice of the weights stays in its core's cache), activates its
+//! gates and writes its units of the new state. The backward mirrors it: a lane turns the
+//! gradients of its units into the gradients of its gates, and after the barrier computes the
+//! gradient of its units of the previous state from every lane's gate gradients. Every batch
+//! row stays in each GEMM, so the GEMMs keep their full tiles however small the batch.
+//!
+//! Inside the op everything is time-major (`[T, B, ...]`), and the gates are ordered lane by
+//! lane (`[i f g o]` of lane 0's units, then lane 1's...). The input projection
+//! `x W_ih^T + bias` is one GEMM per lane before the first step, and the weight, bias and
+//! input gradients are GEMMs over all steps after the backward: no tensor of pre-activations
+//! goes through candle's autograd.
 //!
 //! `keep [B, T]` resets the state: after step `t` the state carried into step `t + 1` is
 //! `keep[b, t] * (h_t, c_t)`, so a 0 ends an episode. The initial state and `keep` get no
@@ -18,22 +27,32 @@
 
 use crate::gemm::{M, gemm};
 use crate::ops::{column_sums, slice, with_values};
-use crate::par::{MIN_PARALLEL_FLOPS, gemm_threads, ranges, run_all, split_by_ranges, threads, with_scratch, zeros};
+use crate::par::{MIN_PARALLEL_FLOPS, Shared, gemm_threads, lockstep, ranges, run_all, threads, zeros};
 use crate::simd::{dispatch, sigmoid, tanh};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
+use std::ops::Range;
 use std::sync::{Arc, Mutex};
 
-/// What the forward keeps for the backward, all batch-major.
-pub(crate) struct Stash {
-    /// `[B, T, 4H]` activated gates.
+/// What one lane of the forward keeps for the backward, time-major, for its `n` units.
+#[derive(Default)]
+struct LaneStash {
+    /// `[T, B, 4n]` activated gates.
     gates: Vec<f32>,
-    /// `[B, T, H]` the hidden state each step starts from.
-    prev_h: Vec<f32>,
-    /// `[B, T, H]` the cell state each step starts from.
+    /// `[T, B, n]` the cell state each step starts from.
     prev_c: Vec<f32>,
-    /// `[B, T, H]` `tanh(c_t)`.
+    /// `[T, B, n]` `tanh(c_t)`.
     tanh_c: Vec<f32>,
-    /// `[B, T, H]` `c_t`.
+}
+
+/// What the forward keeps for the backward.
+pub(crate) struct Stash {
+    /// The hidden units of each lane.
+    units: Vec<Range<usize>>,
+    /// Per lane.
+    lanes: Vec<LaneStash>,
+    /// `[T, B, H]` the hidden state each step starts from.
+    prev_h: Vec<f32>,
+    /// `[B, T, H]` the cell states `c_t`, for the caller.
     c: Vec<f32>,
 }
 
@@ -53,6 +72,8 @@ pub(crate) struct LstmSeq {
     pub c0: Vec<f32>,
     /// `[B, T]` state multipliers after each step (`None`: all ones).
     pub keep: Option<Vec<f32>>,
+    /// Lanes to use instead of [`lanes`]'s choice (for tests).
+    lanes: Option<usize>,
     stash: Cells,
 }
 
@@ -62,6 +83,7 @@ impl LstmSeq {
             h0,
             c0,
             keep,
+            lanes: None,
             stash: Arc::new(Mutex::new(None)),
         }
     }
@@ -92,25 +114,47 @@ impl LstmSeq {
         }
         Ok((b, t, i, h))
     }
+
+    /// The state multiplier after step `s` of row `r`.
+    fn keep(&self, r: usize, t: usize, s: usize) -> f32 {
+        self.keep.as_ref().map_or(1.0, |k| k[r * t + s])
+    }
 }
 
-/// Fewest batch rows a part gets: the `gemm` crate's AVX2 microkernels are 6 rows of the
-/// batch wide, so a part of 8 rows runs a 6-wide and a 2-wide tile per step (2 threads over a
-/// batch of 16 were no faster than one, on AVX2 and on AVX-512 alike).
-const MIN_PART_ROWS: usize = 12;
+/// Fewest hidden units a lane gets.
+const MIN_LANE_UNITS: usize = 16;
 
-/// How to share a recurrence over `rows` batch rows: `(parts, threads per step GEMM)`. One
-/// part per thread (more would only shrink the per-step GEMMs) when each gets
-/// `MIN_PART_ROWS` rows; otherwise one part whose per-step GEMMs use all the threads (the
-/// `gemm` crate splits their columns, so the values are those of one thread).
-fn row_parts(flops: usize, rows: usize) -> (usize, usize) {
-    if flops < MIN_PARALLEL_FLOPS || threads() == 1 {
-        (1, 1)
-    } else if rows >= threads() * MIN_PART_ROWS {
-        (threads(), 1)
+/// How many lanes run a recurrence of `flops` over `h` hidden units: one per thread, unless
+/// the op is small.
+fn lanes(flops: usize, h: usize) -> usize {
+    if flops < MIN_PARALLEL_FLOPS {
+        1
     } else {
-        (1, threads())
+        threads().min(h / MIN_LANE_UNITS).max(1)
     }
+}
+
+/// The rows of a `[4H, cols]` gate-major matrix (PyTorch's order) in the op's order: for each
+/// lane, the `i`, `f`, `g` and `o` rows of its units.
+fn lane_rows(w: &[f32], cols: usize, h: usize, units: &[Range<usize>]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(w.len());
+    for u in units {
+        for q in 0..4 {
+            out.extend_from_slice(&w[(q * h + u.start) * cols..(q * h + u.end) * cols]);
+        }
+    }
+    out
+}
+
+/// `[B, T, n]` rows as `[T, B, n]`, or back (`b` and `t` swapped).
+fn swap_major(v: &[f32], b: usize, t: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; v.len()];
+    for r in 0..b {
+        for s in 0..t {
+            out[(s * b + r) * n..][..n].copy_from_slice(&v[(r * t + s) * n..][..n]);
+        }
+    }
+    out
 }
 
 dispatch! {
@@ -178,15 +222,15 @@ dispatch! {
 }
 
 dispatch! {
-    /// `wt [cols, rows] = w^T` for a row-major `w [rows, cols]`: 16 rows at a time, so the
-    /// writes are runs of 16 and the reads 16 sequential streams.
-    fn transpose(w: &[f32], rows: usize, cols: usize, wt: &mut [f32]) {
+    /// `wt [cols, rows] = w^T` (row stride `wt_rs`) for a row-major `w [rows, cols]`: 16 rows
+    /// at a time, so the writes are runs of 16 and the reads 16 sequential streams.
+    fn transpose(w: &[f32], rows: usize, cols: usize, wt: &mut [f32], wt_rs: usize) {
         const R: usize = 16;
         let full = rows / R * R;
         for j0 in (0..full).step_by(R) {
             let block: [&[f32]; R] = std::array::from_fn(|i| &w[(j0 + i) * cols..][..cols]);
             for k in 0..cols {
-                let dst = &mut wt[k * rows + j0..][..R];
+                let dst = &mut wt[k * wt_rs + j0..][..R];
                 for i in 0..R {
                     dst[i] = block[i][k];
                 }
@@ -194,10 +238,38 @@ dispatch! {
         }
         for j in full..rows {
             for k in 0..cols {
-                wt[k * rows + j] = w[j * cols + k];
+                wt[k * wt_rs + j] = w[j * cols + k];
             }
         }
     }
+}
+
+/// Runs `f` on every item, in parallel when the work (`flops`) is worth it.
+fn each<T: Send>(flops: usize, items: Vec<T>, f: impl Fn(T) + Sync) {
+    if gemm_threads(flops) > 1 {
+        run_all(items, f);
+    } else {
+        items.into_iter().for_each(f);
+    }
+}
+
+/// What a lane of the forward works on.
+#[derive(Default)]
+struct LaneFwd {
+    stash: LaneStash,
+    /// `[H, 4n]` the lane's columns of `W_hh^T`.
+    wt: Vec<f32>,
+}
+
+/// What a lane of the backward works on, for its `n` units.
+#[derive(Default)]
+struct LaneBwd {
+    /// `[B, n]` the gradient of the hidden state fed to the next step.
+    dh: Vec<f32>,
+    /// `[B, n]` the gradient of the cell state fed to the next step.
+    dc: Vec<f32>,
+    /// `[4H, n]` the lane's columns of `W_hh`, rows in the op's gate order.
+    wp: Vec<f32>,
 }
 
 impl CustomOp3 for LstmSeq {
@@ -217,87 +289,103 @@ impl CustomOp3 for LstmSeq {
         let (b, t, ni, h) = self.dims(l1.shape(), l2.shape(), l3.shape())?;
         let (x, wib, w) = (slice(s1, l1, "lstm")?, slice(s2, l2, "lstm")?, slice(s3, l3, "lstm")?);
         let g4 = 4 * h;
+        let n = self.lanes.unwrap_or_else(|| lanes(2 * b * t * g4 * (h + ni), h));
+        let units = ranges(h, n);
+        let xt = swap_major(x, b, t, ni);
+        let wibp = lane_rows(wib, ni + 1, h, &units);
+        let mut prev_h = zeros(t * b * h);
+        prev_h[..b * h].copy_from_slice(&self.h0);
         let mut y = zeros(b * t * h);
-        // The gates start as the bias (written once, no zeroing first), plus x W_ih^T.
-        let bias: Vec<f32> = wib.chunks_exact(ni + 1).map(|row| row[ni]).collect();
-        let mut gates = Vec::with_capacity(b * t * g4);
-        for _ in 0..b * t {
-            gates.extend_from_slice(&bias);
-        }
-        gemm(
-            b * t,
-            g4,
-            ni,
-            &mut gates,
-            g4,
-            M::rows(x, ni),
-            M::t(wib, ni + 1),
-            true,
-            gemm_threads(2 * b * t * g4 * ni),
-        );
-        let mut st = Stash {
-            c: zeros(b * t * h),
-            gates,
-            prev_h: zeros(b * t * h),
-            prev_c: zeros(b * t * h),
-            tanh_c: zeros(b * t * h),
-        };
-        // W_hh^T as a row-major [H, 4H]: the GEMM then streams it without repacking it every step.
-        let mut wt = vec![0f32; h * g4];
-        transpose(w, g4, h, &mut wt);
-        let wt = &wt;
-        let (np, gt) = row_parts(2 * b * t * g4 * h, b);
-        let rs = ranges(b, np);
-        let items: Vec<_> = rs
-            .iter()
-            .cloned()
-            .zip(split_by_ranges(&mut y, &rs, t * h))
-            .zip(split_by_ranges(&mut st.c, &rs, t * h))
-            .zip(split_by_ranges(&mut st.gates, &rs, t * g4))
-            .zip(split_by_ranges(&mut st.prev_h, &rs, t * h))
-            .zip(split_by_ranges(&mut st.prev_c, &rs, t * h))
-            .zip(split_by_ranges(&mut st.tanh_c, &rs, t * h))
-            .collect();
-        run_all(items, |((((((range, y), cs), gates), ph), pc), tc)| {
-            let nb = range.len();
-            for r in 0..nb {
-                let row = range.start + r;
-                ph[r * t * h..][..h].copy_from_slice(&self.h0[row * h..][..h]);
-                pc[r * t * h..][..h].copy_from_slice(&self.c0[row * h..][..h]);
-            }
-            for s in 0..t {
+        let mut c = zeros(b * t * h);
+        let work: Vec<Mutex<LaneFwd>> = units.iter().map(|_| Mutex::default()).collect();
+        {
+            let (ph, ys, cs) = (Shared::new(&mut prev_h), Shared::new(&mut y), Shared::new(&mut c));
+            lockstep(units.len(), t, |l, s| {
+                let u = &units[l];
+                let (u0, nu) = (u.start, u.len());
+                let g = 4 * nu;
+                let mut guard = work[l].lock().expect("lane lock");
+                let LaneFwd { stash, wt } = &mut *guard;
+                if s == 0 {
+                    // The lane's columns of W_hh^T, its gates' start (bias + x W_ih^T) and its
+                    // units of the initial cell state.
+                    *wt = vec![0f32; h * g];
+                    for q in 0..4 {
+                        transpose(&w[(q * h + u0) * h..][..nu * h], nu, h, &mut wt[q * nu..], g);
+                    }
+                    let wl = &wibp[4 * u0 * (ni + 1)..][..g * (ni + 1)];
+                    let bias: Vec<f32> = wl.chunks_exact(ni + 1).map(|row| row[ni]).collect();
+                    stash.gates = Vec::with_capacity(t * b * g);
+                    for _ in 0..t * b {
+                        stash.gates.extend_from_slice(&bias);
+                    }
+                    gemm(
+                        t * b,
+                        g,
+                        ni,
+                        &mut stash.gates,
+                        g,
+                        M::rows(&xt, ni),
+                        M::t(wl, ni + 1),
+                        true,
+                        1,
+                    );
+                    stash.prev_c = vec![0f32; t * b * nu];
+                    for r in 0..b {
+                        stash.prev_c[r * nu..][..nu].copy_from_slice(&self.c0[r * h + u0..][..nu]);
+                    }
+                    stash.tanh_c = vec![0f32; t * b * nu];
+                }
+                // SAFETY (all three `Shared`s): step `s` reads block `s` of `prev_h`, which
+                // lanes write only in step `s - 1` (before the barrier), and each lane writes
+                // only its own units of block `s + 1` and of the rows of `y` and `c`.
+                let h_prev = unsafe { ph.read(s * b * h..(s + 1) * b * h) };
                 gemm(
-                    nb,
-                    g4,
+                    b,
+                    g,
                     h,
-                    &mut gates[s * g4..],
-                    t * g4,
-                    M::rows(&ph[s * h..], t * h),
-                    M::rows(wt, g4),
+                    &mut stash.gates[s * b * g..][..b * g],
+                    g,
+                    M::rows(h_prev, h),
+                    M::rows(wt, g),
                     true,
-                    gt,
+                    1,
                 );
-                for r in 0..nb {
-                    let i = r * t + s;
-                    let (yh, yc) = (&mut y[i * h..][..h], &mut cs[i * h..][..h]);
+                for r in 0..b {
+                    let i = s * b + r;
+                    let at = (r * t + s) * h + u0;
+                    let (yh, yc) = unsafe { (ys.write(at..at + nu), cs.write(at..at + nu)) };
+                    let (pc, tc) = stash.prev_c.split_at_mut((i + 1) * nu);
                     cell_fwd(
-                        &mut gates[i * g4..][..g4],
-                        &pc[i * h..][..h],
+                        &mut stash.gates[i * g..][..g],
+                        &pc[i * nu..],
                         yh,
                         yc,
-                        &mut tc[i * h..][..h],
+                        &mut stash.tanh_c[i * nu..][..nu],
                     );
                     if s + 1 < t {
-                        let k = self.keep.as_ref().map_or(1.0, |k| k[(range.start + r) * t + s]);
-                        for j in 0..h {
-                            ph[(i + 1) * h + j] = k * yh[j];
-                            pc[(i + 1) * h + j] = k * yc[j];
+                        let k = self.keep(r, t, s);
+                        let at = ((s + 1) * b + r) * h + u0;
+                        let next_h = unsafe { ph.write(at..at + nu) };
+                        let next_c = &mut tc[(b - 1) * nu..][..nu];
+                        for j in 0..nu {
+                            next_h[j] = k * yh[j];
+                            next_c[j] = k * yc[j];
                         }
                     }
                 }
-            }
-        });
-        *self.stash.lock().expect("stash lock") = Some(Arc::new(st));
+            });
+        }
+        let lanes = work
+            .into_iter()
+            .map(|m| m.into_inner().expect("lane lock").stash)
+            .collect();
+        *self.stash.lock().expect("stash lock") = Some(Arc::new(Stash {
+            units,
+            lanes,
+            prev_h,
+            c,
+        }));
         Ok((CpuStorage::F32(y), Shape::from((b, t, h))))
     }
 
@@ -313,65 +401,91 @@ impl CustomOp3 for LstmSeq {
         let Some(st) = self.stash.lock().expect("stash lock").clone() else {
             bail!("wm-nn lstm: backward without a forward")
         };
+        let units = &st.units;
         let g4 = 4 * h;
-        let mut dgx = zeros(b * t * g4);
-        let (np, gt) = row_parts(4 * b * t * g4 * h, b);
+        // [T, B, 4H] the gradients of the pre-activations, gates in the op's order.
+        let mut dgx = zeros(t * b * g4);
         with_values(w, "lstm", |w| {
             with_values(dy, "lstm", |dy| {
-                let rs = ranges(b, np);
-                let items: Vec<_> = rs.iter().cloned().zip(split_by_ranges(&mut dgx, &rs, t * g4)).collect();
-                run_all(items, |(range, da)| {
-                    let nb = range.len();
-                    with_scratch([nb * h, nb * h], |[dh, dc]| {
-                        dh.fill(0.0);
-                        dc.fill(0.0);
-                        for s in (0..t).rev() {
-                            for r in 0..nb {
-                                let row = range.start + r;
-                                let i = row * t + s;
-                                let k = self.keep.as_ref().map_or(1.0, |k| k[i]);
-                                cell_bwd(
-                                    &dy[i * h..][..h],
-                                    &dh[r * h..][..h],
-                                    &mut dc[r * h..][..h],
-                                    k,
-                                    &st.gates[i * g4..][..g4],
-                                    &st.prev_c[i * h..][..h],
-                                    &st.tanh_c[i * h..][..h],
-                                    &mut da[(r * t + s) * g4..][..g4],
-                                );
-                            }
-                            if s > 0 {
-                                gemm(
-                                    nb,
-                                    h,
-                                    g4,
-                                    dh,
-                                    h,
-                                    M::rows(&da[s * g4..], t * g4),
-                                    M::rows(w, h),
-                                    false,
-                                    gt,
-                                );
+                let work: Vec<Mutex<LaneBwd>> = units.iter().map(|_| Mutex::default()).collect();
+                let dd = Shared::new(&mut dgx);
+                lockstep(units.len(), t, |l, k| {
+                    let s = t - 1 - k;
+                    let u = &units[l];
+                    let (u0, nu) = (u.start, u.len());
+                    let g = 4 * nu;
+                    let ls = &st.lanes[l];
+                    let mut guard = work[l].lock().expect("lane lock");
+                    let LaneBwd { dh, dc, wp } = &mut *guard;
+                    if k == 0 {
+                        *dh = vec![0f32; b * nu];
+                        *dc = vec![0f32; b * nu];
+                        wp.reserve(g4 * nu);
+                        for v in units {
+                            for q in 0..4 {
+                                for j in v.clone() {
+                                    wp.extend_from_slice(&w[(q * h + j) * h + u0..][..nu]);
+                                }
                             }
                         }
-                    });
+                    } else {
+                        // SAFETY: block `s + 1` was written in the step before (before the
+                        // barrier); this step's lanes write only their pieces of block `s`.
+                        let da_next = unsafe { dd.read((s + 1) * b * g4..(s + 2) * b * g4) };
+                        gemm(b, nu, g4, dh, nu, M::rows(da_next, g4), M::rows(wp, nu), false, 1);
+                    }
+                    for r in 0..b {
+                        let i = s * b + r;
+                        let at = i * g4 + 4 * u0;
+                        // SAFETY: the lane's own gates of row `r` in block `s`.
+                        let da = unsafe { dd.write(at..at + g) };
+                        cell_bwd(
+                            &dy[(r * t + s) * h + u0..][..nu],
+                            &dh[r * nu..][..nu],
+                            &mut dc[r * nu..][..nu],
+                            self.keep(r, t, s),
+                            &ls.gates[i * g..][..g],
+                            &ls.prev_c[i * nu..][..nu],
+                            &ls.tanh_c[i * nu..][..nu],
+                            da,
+                        );
+                    }
                 });
             })
         })??;
+        // The weight gradients' rows in PyTorch's order: gate `q` of lane `l` is rows
+        // `q H + units[l]`, columns `4 units[l].start + q n..` of `dgx`.
+        let blocks = || (0..4).flat_map(|q| units.iter().map(move |u| (q, u.clone())));
+        fn rows_of(
+            blocks: impl Iterator<Item = (usize, Range<usize>)>,
+            m: &mut [f32],
+            cols: usize,
+        ) -> Vec<(usize, Range<usize>, &mut [f32])> {
+            let mut rest = m;
+            let mut out = Vec::new();
+            for (q, u) in blocks {
+                let (head, tail) = rest.split_at_mut(u.len() * cols);
+                out.push((q, u, head));
+                rest = tail;
+            }
+            out
+        }
         let dw = if w.track_op() {
             let mut dw = vec![0f32; g4 * h];
-            gemm(
-                g4,
-                h,
-                b * t,
-                &mut dw,
-                h,
-                M::t(&dgx, g4),
-                M::rows(&st.prev_h, h),
-                false,
-                gemm_threads(2 * b * t * g4 * h),
-            );
+            each(2 * b * t * g4 * h, rows_of(blocks(), &mut dw, h), |(q, u, dst)| {
+                let dg = &dgx[4 * u.start + q * u.len()..];
+                gemm(
+                    u.len(),
+                    h,
+                    t * b,
+                    dst,
+                    h,
+                    M::t(dg, g4),
+                    M::rows(&st.prev_h, h),
+                    false,
+                    1,
+                );
+            });
             Some(Tensor::from_vec(dw, (g4, h), w.device())?)
         } else {
             None
@@ -380,41 +494,53 @@ impl CustomOp3 for LstmSeq {
             // [dW_ih | dbias]: dgx^T x in the first I columns, the sums of dgx in the last.
             let mut dwib = vec![0f32; g4 * (ni + 1)];
             with_values(x, "lstm", |xv| {
-                gemm(
-                    g4,
-                    ni,
-                    b * t,
-                    &mut dwib,
-                    ni + 1,
-                    M::t(&dgx, g4),
-                    M::rows(xv, ni),
-                    false,
-                    gemm_threads(2 * b * t * g4 * ni),
-                )
+                let xt = swap_major(xv, b, t, ni);
+                each(
+                    2 * b * t * g4 * ni,
+                    rows_of(blocks(), &mut dwib, ni + 1),
+                    |(q, u, dst)| {
+                        let dg = &dgx[4 * u.start + q * u.len()..];
+                        gemm(
+                            u.len(),
+                            ni,
+                            t * b,
+                            dst,
+                            ni + 1,
+                            M::t(dg, g4),
+                            M::rows(&xt, ni),
+                            false,
+                            1,
+                        );
+                    },
+                );
             })?;
-            for (row, d) in dwib.chunks_exact_mut(ni + 1).zip(column_sums(&dgx, g4)) {
-                row[ni] = d as f32;
+            let sums = column_sums(&dgx, g4);
+            for (q, u) in blocks() {
+                for (j, unit) in u.clone().enumerate() {
+                    dwib[(q * h + unit) * (ni + 1) + ni] = sums[4 * u.start + q * u.len() + j] as f32;
+                }
             }
             Some(Tensor::from_vec(dwib, (g4, ni + 1), wib.device())?)
         } else {
             None
         };
         let dx = if x.track_op() {
-            let mut dx = vec![0f32; b * t * ni];
+            let mut dxt = vec![0f32; t * b * ni];
             with_values(wib, "lstm", |wv| {
+                let wibp = lane_rows(wv, ni + 1, h, units);
                 gemm(
-                    b * t,
+                    t * b,
                     ni,
                     g4,
-                    &mut dx,
+                    &mut dxt,
                     ni,
                     M::rows(&dgx, g4),
-                    M::rows(wv, ni + 1),
+                    M::rows(&wibp, ni + 1),
                     false,
                     gemm_threads(2 * b * t * g4 * ni),
                 )
             })?;
-            Some(Tensor::from_vec(dx, (b, t, ni), x.device())?)
+            Some(Tensor::from_vec(swap_major(&dxt, t, b, ni), (b, t, ni), x.device())?)
         } else {
             None
         };
@@ -426,12 +552,77 @@ impl CustomOp3 for LstmSeq {
 mod tests {
     use super::*;
 
+    use candle_core::{Device, Var};
+
+    /// Outputs and gradients `[h, c, dx, d[W_ih | bias], dW_hh]` of the op with `lanes` lanes
+    /// on a pool of `threads` threads, for the loss `sum(h * r)`.
+    fn run(lanes: usize, threads: usize, (b, t, ni, h): (usize, usize, usize, usize)) -> Vec<Vec<f32>> {
+        let v = |n: usize, salt: f32| -> Vec<f32> { (0..n).map(|i| (i as f32 * 0.618 + salt).sin()).collect() };
+        let dev = &Device::Cpu;
+        let var = |n, salt, shape: &[usize]| Var::from_vec(v(n, salt), shape, dev).unwrap();
+        let x = var(b * t * ni, 0.1, &[b, t, ni]);
+        let wib = var(4 * h * (ni + 1), 0.2, &[4 * h, ni + 1]);
+        let w =
+            Var::from_tensor(&(Tensor::from_vec(v(4 * h * h, 0.3), (4 * h, h), dev).unwrap() * 0.3).unwrap()).unwrap();
+        let keep: Vec<f32> = (0..b * t).map(|i| if i % 5 == 3 { 0.0 } else { 1.0 }).collect();
+        let mut op = LstmSeq::new(v(b * h, 0.4), v(b * h, 0.5), Some(keep));
+        op.lanes = Some(lanes);
+        let cells = op.cells();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let y = x.apply_op3(&wib, &w, op).unwrap();
+            let r = Tensor::from_vec(v(b * t * h, 0.6), (b, t, h), dev).unwrap();
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            vec![
+                flat(&y),
+                super::cells(&cells).unwrap(),
+                flat(g.get(&x).unwrap()),
+                flat(g.get(&wib).unwrap()),
+                flat(g.get(&w).unwrap()),
+            ]
+        })
+    }
+
+    /// The values depend on the number of lanes only: not on how many threads run them, or
+    /// on which thread runs which lane (one thread runs every lane of a pool of one).
+    #[test]
+    fn lanes_give_the_same_values_on_any_threads() {
+        let dims = (5, 7, 3, 37);
+        for lanes in [2, 3] {
+            let one = run(lanes, 1, dims);
+            for threads in [2, 3, 4] {
+                assert!(run(lanes, threads, dims) == one, "{lanes} lanes on {threads} threads");
+            }
+        }
+    }
+
+    /// Any split of the hidden units computes the same recurrence (within rounding: the
+    /// gradient of the hidden state sums the gates in another order).
+    #[test]
+    fn lanes_agree_with_one_lane() {
+        for dims in [(5, 7, 3, 37), (16, 9, 35, 64), (1, 3, 1, 5)] {
+            let one = run(1, 1, dims);
+            for lanes in [2, 3, 5] {
+                for (n, (got, want)) in run(lanes, 2, dims).iter().zip(&one).enumerate() {
+                    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+                    for (i, (a, e)) in got.iter().zip(want).enumerate() {
+                        assert!(
+                            (a - e).abs() <= 1e-5 * scale,
+                            "{dims:?} {lanes} lanes, output {n}[{i}]: {a} vs {e}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn transpose_matches_a_naive_one() {
         for (rows, cols) in [(1, 1), (16, 3), (40, 7), (1024, 256), (33, 17)] {
             let w: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
             let mut wt = vec![-1.0; rows * cols];
-            transpose(&w, rows, cols, &mut wt);
+            transpose(&w, rows, cols, &mut wt, rows);
             for j in 0..rows {
                 for k in 0..cols {
                     assert_eq!(wt[k * rows + j], w[j * cols + k], "{rows}x{cols} at {j},{k}");

@@ -7,8 +7,12 @@
 //! gathered blocks) are kept per thread and reused, so the kernels allocate only their outputs.
 
 use std::cell::RefCell;
+use std::marker::PhantomData;
 use std::ops::Range;
+use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
 
 /// Below this many floating-point operations a kernel runs on one thread.
 pub(crate) const MIN_PARALLEL_FLOPS: usize = 4_000_000;
@@ -97,6 +101,196 @@ pub(crate) fn run_all<T: Send>(items: Vec<T>, f: impl Fn(T) + Sync) {
     run_pull(items, |_, item| f(item));
 }
 
+/// How long [`lockstep`] waits for a pool thread to take a share of the lanes before the
+/// calling thread runs that share itself. Waking a sleeping pool thread takes tens of
+/// microseconds here; a pool thread busy elsewhere (a lock-step op inside another parallel
+/// op) may never come, and waiting for it would deadlock.
+const CHECK_IN: Duration = Duration::from_millis(1);
+
+/// Spins before a waiting thread starts yielding its core.
+const SPINS: u32 = 1 << 12;
+
+/// What the threads of one [`lockstep`] call share.
+struct Team {
+    /// Per share of the lanes (index 0: the calling thread's): open, taken by a pool thread,
+    /// or taken back by the calling thread.
+    shares: Vec<AtomicU8>,
+    /// Threads in the team once the shares are settled (0 until then).
+    parties: AtomicUsize,
+    /// Threads that reached the barrier of the current step.
+    arrived: AtomicUsize,
+    /// Barriers passed.
+    generation: AtomicUsize,
+    /// A lane panicked: the others stop at their next barrier.
+    failed: AtomicBool,
+}
+
+const OPEN: u8 = 0;
+const TAKEN: u8 = 1;
+const CALLER: u8 = 2;
+
+impl Team {
+    /// Waits until `done`; false if a lane panicked meanwhile.
+    fn wait(&self, done: impl Fn() -> bool) -> bool {
+        let mut spins = 0;
+        while !done() {
+            if self.failed.load(Ordering::Acquire) {
+                return false;
+            }
+            if spins < SPINS {
+                spins += 1;
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+        true
+    }
+
+    /// Waits until every thread of the team reached this barrier; false if a lane panicked.
+    /// What a thread wrote before it is visible to all after it.
+    fn barrier(&self, parties: usize) -> bool {
+        let generation = self.generation.load(Ordering::Acquire);
+        if self.arrived.fetch_add(1, Ordering::AcqRel) + 1 == parties {
+            self.arrived.store(0, Ordering::Relaxed);
+            self.generation.store(generation + 1, Ordering::Release);
+            return true;
+        }
+        self.wait(|| self.generation.load(Ordering::Acquire) != generation)
+    }
+
+    /// Runs the lanes of `shares` (share `w` has lanes `w, w + n, ...` of `n` shares) through
+    /// every step, with a barrier between steps.
+    fn run(&self, shares: &[usize], lanes: usize, steps: usize, f: &(impl Fn(usize, usize) + Sync)) {
+        let n = self.shares.len();
+        let parties = self.parties.load(Ordering::Acquire);
+        let work = || {
+            for s in 0..steps {
+                for &w in shares {
+                    for l in (w..lanes).step_by(n) {
+                        f(l, s);
+                    }
+                }
+                if s + 1 < steps && !self.barrier(parties) {
+                    return;
+                }
+            }
+        };
+        if let Err(panic) = catch_unwind(AssertUnwindSafe(work)) {
+            self.failed.store(true, Ordering::Release);
+            resume_unwind(panic);
+        }
+    }
+}
+
+/// Runs `f(lane, step)` for every lane below `lanes` and step below `steps`: the lanes of a
+/// step at once, on up to [`threads`] threads (the calling thread and pool threads), and
+/// every lane of a step before any lane of the next (a barrier between steps). A thread keeps
+/// its lanes through all the steps.
+///
+/// For a recurrence split across threads, with one hand-off per call instead of one per
+/// step. `f` must give the same values whichever thread runs a lane: a pool thread that does
+/// not come within [`CHECK_IN`] has its lanes run by the calling thread.
+pub(crate) fn lockstep(lanes: usize, steps: usize, f: impl Fn(usize, usize) + Sync) {
+    let n = workers(lanes);
+    if n <= 1 {
+        for s in 0..steps {
+            for l in 0..lanes {
+                f(l, s);
+            }
+        }
+        return;
+    }
+    let team = Team {
+        shares: (0..n)
+            .map(|w| AtomicU8::new(if w == 0 { CALLER } else { OPEN }))
+            .collect(),
+        parties: AtomicUsize::new(0),
+        arrived: AtomicUsize::new(0),
+        generation: AtomicUsize::new(0),
+        failed: AtomicBool::new(false),
+    };
+    let (team, f) = (&team, &f);
+    rayon::in_place_scope(|scope| {
+        for w in 1..n {
+            scope.spawn(move |_| {
+                let claimed = team.shares[w].compare_exchange(OPEN, TAKEN, Ordering::AcqRel, Ordering::Acquire);
+                if claimed.is_ok() && team.wait(|| team.parties.load(Ordering::Acquire) != 0) {
+                    team.run(&[w], lanes, steps, f);
+                }
+            });
+        }
+        let deadline = Instant::now() + CHECK_IN;
+        team.wait(|| team.shares.iter().all(|s| s.load(Ordering::Acquire) != OPEN) || Instant::now() >= deadline);
+        let mut mine = vec![0];
+        for w in 1..n {
+            if team.shares[w]
+                .compare_exchange(OPEN, CALLER, Ordering::AcqRel, Ordering::Acquire)
+                .is_ok()
+            {
+                mine.push(w);
+            }
+        }
+        team.parties.store(n + 1 - mine.len(), Ordering::Release);
+        team.run(&mine, lanes, steps, f);
+    });
+}
+
+/// A slice the lanes of [`lockstep`] share: each writes its own pieces of it and reads what
+/// the others wrote in earlier steps.
+pub(crate) struct Shared<'a> {
+    ptr: *mut f32,
+    len: usize,
+    _borrow: PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: a `Shared` is a `&mut [f32]` whose pieces the callers of `read` and `write` promise
+// to use without data races.
+unsafe impl Send for Shared<'_> {}
+// SAFETY: as above.
+unsafe impl Sync for Shared<'_> {}
+
+impl<'a> Shared<'a> {
+    /// Shares `data` for as long as the `Shared` lives.
+    pub fn new(data: &'a mut [f32]) -> Self {
+        Shared {
+            ptr: data.as_mut_ptr(),
+            len: data.len(),
+            _borrow: PhantomData,
+        }
+    }
+
+    fn check(&self, r: &Range<usize>) {
+        assert!(
+            r.start <= r.end && r.end <= self.len,
+            "shared slice: {r:?} out of 0..{}",
+            self.len
+        );
+    }
+
+    /// The values in `r`.
+    ///
+    /// # Safety
+    /// No thread may write any of `r` while the returned slice lives.
+    pub unsafe fn read(&self, r: Range<usize>) -> &[f32] {
+        self.check(&r);
+        // SAFETY: in bounds (checked); no writer meanwhile (the caller's promise).
+        unsafe { std::slice::from_raw_parts(self.ptr.add(r.start), r.len()) }
+    }
+
+    /// The values in `r`, to write.
+    ///
+    /// # Safety
+    /// No other thread (or other live slice of this one) may read or write any of `r` while
+    /// the returned slice lives.
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn write(&self, r: Range<usize>) -> &mut [f32] {
+        self.check(&r);
+        // SAFETY: in bounds (checked); exclusive (the caller's promise).
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(r.start), r.len()) }
+    }
+}
+
 /// A pointer the pool's threads may share (each writes its own disjoint range).
 struct SharedPtr(*mut f32);
 
@@ -175,6 +369,59 @@ mod tests {
             assert_eq!(v.len(), n);
             assert!(v.iter().all(|&x| x.to_bits() == 0), "n {n}");
         }
+    }
+
+    /// Every lane of a step runs before any lane of the next, on any number of threads.
+    #[test]
+    fn lockstep_runs_every_step_after_the_last() {
+        for lanes in [1, 2, 3, 5] {
+            let steps = 200;
+            let done: Vec<AtomicUsize> = (0..lanes).map(|_| AtomicUsize::new(0)).collect();
+            lockstep(lanes, steps, |l, s| {
+                for (m, d) in done.iter().enumerate() {
+                    let seen = d.load(Ordering::Acquire);
+                    assert!(
+                        seen >= s && (seen <= s + 1 || m == l),
+                        "lane {l} at step {s} saw lane {m} at {seen}"
+                    );
+                }
+                assert_eq!(done[l].fetch_add(1, Ordering::AcqRel), s);
+            });
+            assert!(done.iter().all(|d| d.load(Ordering::Acquire) == steps), "lanes {lanes}");
+        }
+    }
+
+    /// A panic in one lane reaches the caller instead of leaving the others at a barrier.
+    #[test]
+    fn lockstep_passes_a_lane_panic_on() {
+        let r = std::panic::catch_unwind(|| {
+            lockstep(2, 50, |l, s| {
+                if l == 1 && s == 10 {
+                    panic!("lane 1 fails");
+                }
+            })
+        });
+        assert!(r.is_err());
+    }
+
+    /// Inside a parallel op whose threads are all busy, the calling thread runs the lanes
+    /// alone rather than waiting for a pool thread that never comes.
+    #[test]
+    fn lockstep_does_not_wait_for_a_busy_pool() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let total = AtomicUsize::new(0);
+        pool.install(|| {
+            rayon::scope(|s| {
+                for _ in 0..2 {
+                    s.spawn(|_| {
+                        lockstep(2, 20, |_, _| {
+                            total.fetch_add(1, Ordering::Relaxed);
+                        })
+                    });
+                }
+            })
+        });
+        assert_eq!(total.load(Ordering::Relaxed), 2 * 2 * 20);
     }
 
     #[test]
