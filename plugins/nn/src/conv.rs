@@ -128,71 +128,104 @@ fn merge_phases(phases: &[f32], h: usize, w: usize, s: usize, plane: &mut [f32])
     }
 }
 
-/// `dst.copy_from_slice(src)` for the short runs of im2col (a few to a few dozen values), as
-/// fixed-size moves the compiler inlines instead of a call to `memcpy` per run.
+/// Copies `runs` runs of `len` values: run `i` from `src[i * ss..]` to `dst[i * ds..]`. The
+/// runs of im2col are a few to a few dozen values: each is copied with fixed-size moves
+/// (the last one overlapping the one before when `len` is not a multiple), chosen once for
+/// all the runs, with the bounds checked once.
 #[inline(always)]
-fn copy_run(dst: &mut [f32], src: &[f32]) {
-    let n = dst.len();
-    let src = &src[..n];
-    if n >= 16 {
-        let mut i = 0;
-        while i + 16 <= n {
-            dst[i..i + 16].copy_from_slice(&src[i..i + 16]);
-            i += 16;
-        }
-        if i < n {
-            // The last 16 again, overlapping what was copied: the same values.
-            dst[n - 16..].copy_from_slice(&src[n - 16..]);
-        }
-    } else if n >= 8 {
-        dst[..8].copy_from_slice(&src[..8]);
-        dst[n - 8..].copy_from_slice(&src[n - 8..]);
-    } else if n >= 4 {
-        dst[..4].copy_from_slice(&src[..4]);
-        dst[n - 4..].copy_from_slice(&src[n - 4..]);
-    } else {
-        // At most 3 values: element by element, not a `memcpy` call.
-        if n > 0 {
-            dst[0] = src[0];
-        }
-        if n > 1 {
-            dst[1] = src[1];
-        }
-        if n > 2 {
-            dst[2] = src[2];
+fn copy_runs(dst: &mut [f32], ds: usize, src: &[f32], ss: usize, runs: usize, len: usize) {
+    if runs == 0 || len == 0 {
+        return;
+    }
+    assert!(
+        (runs - 1) * ds + len <= dst.len() && (runs - 1) * ss + len <= src.len(),
+        "im2col runs out of bounds"
+    );
+    let (d, sp) = (dst.as_mut_ptr(), src.as_ptr());
+    // SAFETY: run `i` reads `src[i * ss..i * ss + len]` and writes `dst[i * ds..i * ds + len]`,
+    // in bounds by the assertion; `dst` is borrowed mutably, so the two do not overlap.
+    unsafe {
+        let mv =
+            |w: usize, i: usize, at: usize| std::ptr::copy_nonoverlapping(sp.add(i * ss + at), d.add(i * ds + at), w);
+        match len {
+            1..=3 => {
+                for i in 0..runs {
+                    for j in 0..len {
+                        *d.add(i * ds + j) = *sp.add(i * ss + j);
+                    }
+                }
+            }
+            4..=7 => {
+                for i in 0..runs {
+                    mv(4, i, 0);
+                    mv(4, i, len - 4);
+                }
+            }
+            8..=15 => {
+                for i in 0..runs {
+                    mv(8, i, 0);
+                    mv(8, i, len - 8);
+                }
+            }
+            16..=31 => {
+                for i in 0..runs {
+                    mv(16, i, 0);
+                    mv(16, i, len - 16);
+                }
+            }
+            _ => {
+                for i in 0..runs {
+                    let mut j = 0;
+                    while j + 16 <= len {
+                        mv(16, i, j);
+                        j += 16;
+                    }
+                    if j < len {
+                        mv(16, i, len - 16);
+                    }
+                }
+            }
         }
     }
 }
 
-/// `dst += src` for short runs, in fixed-size blocks the compiler vectorises inline.
+/// `dst[i * ds..][..len] += src[i * ss..][..len]` for each run `i < runs`: the runs of col2im,
+/// in blocks of 8 and 4 and single values, with the bounds checked once.
 #[inline(always)]
-fn add_run(dst: &mut [f32], src: &[f32]) {
-    let n = dst.len();
-    let src = &src[..n];
-    let mut i = 0;
-    while i + 16 <= n {
-        let (d, s) = (&mut dst[i..i + 16], &src[i..i + 16]);
-        for j in 0..16 {
-            d[j] += s[j];
-        }
-        i += 16;
+fn add_runs(dst: &mut [f32], ds: usize, src: &[f32], ss: usize, runs: usize, len: usize) {
+    if runs == 0 || len == 0 {
+        return;
     }
-    if i + 8 <= n {
-        let (d, s) = (&mut dst[i..i + 8], &src[i..i + 8]);
-        for j in 0..8 {
-            d[j] += s[j];
+    assert!(
+        (runs - 1) * ds + len <= dst.len() && (runs - 1) * ss + len <= src.len(),
+        "col2im runs out of bounds"
+    );
+    let (d, sp) = (dst.as_mut_ptr(), src.as_ptr());
+    let (n8, n4) = (len / 8 * 8, len / 4 * 4);
+    for i in 0..runs {
+        // SAFETY: run `i` reads `src[i * ss..i * ss + len]` and updates
+        // `dst[i * ds..i * ds + len]`, in bounds by the assertion; `dst` is borrowed mutably,
+        // so the two do not overlap.
+        unsafe {
+            let (d, sp) = (d.add(i * ds), sp.add(i * ss));
+            let mut j = 0;
+            while j < n8 {
+                for t in 0..8 {
+                    *d.add(j + t) += *sp.add(j + t);
+                }
+                j += 8;
+            }
+            if j < n4 {
+                for t in 0..4 {
+                    *d.add(j + t) += *sp.add(j + t);
+                }
+                j += 4;
+            }
+            while j < len {
+                *d.add(j) += *sp.add(j);
+                j += 1;
+            }
         }
-        i += 8;
-    }
-    if i + 4 <= n {
-        let (d, s) = (&mut dst[i..i + 4], &src[i..i + 4]);
-        for j in 0..4 {
-            d[j] += s[j];
-        }
-        i += 4;
-    }
-    for j in i..n {
-        dst[j] += src[j];
     }
 }
 
@@ -213,25 +246,39 @@ dispatch! {
                 phases
             };
             let rw = if s == 1 { g.w } else { wq };
+            let ow = g.ow;
             for ki in 0..k {
                 let (ylo, yhi) = valid(g.oh, g.h, ki, s, p);
                 for kj in 0..k {
-                    let (xlo, xhi) = valid(g.ow, g.w, kj, s, p);
+                    let (xlo, xhi) = valid(ow, g.w, kj, s, p);
                     let r = (ci * k + ki) * k + kj;
                     let row = &mut col[r * ld..][..n];
-                    for oy in 0..g.oh {
-                        let dst = &mut row[oy * g.ow..][..g.ow];
-                        if oy < ylo || oy >= yhi || xlo >= xhi {
-                            dst.fill(0.0);
-                            continue;
-                        }
-                        let iy = oy * s + ki - p;
-                        dst[..xlo].fill(0.0);
-                        dst[xhi..].fill(0.0);
-                        let x0 = xlo * s + kj - p;
-                        let (q, m0) = (x0 % s, x0 / s);
-                        copy_run(&mut dst[xlo..xhi], &src_plane[(q * g.h + iy) * rw + m0..]);
+                    if ylo >= yhi || xlo >= xhi {
+                        row.fill(0.0);
+                        continue;
                     }
+                    // Zeros where the kernel tap falls in the padding, then one strided copy:
+                    // output row `oy` reads input row `oy * s + ki - p`, `s` rows of its phase
+                    // plane further for each output row.
+                    row[..ylo * ow].fill(0.0);
+                    row[yhi * ow..].fill(0.0);
+                    if xlo > 0 || xhi < ow {
+                        for oy in ylo..yhi {
+                            row[oy * ow..][..xlo].fill(0.0);
+                            row[oy * ow + xhi..(oy + 1) * ow].fill(0.0);
+                        }
+                    }
+                    let x0 = xlo * s + kj - p;
+                    let (q, m0) = (x0 % s, x0 / s);
+                    let iy0 = ylo * s + ki - p;
+                    copy_runs(
+                        &mut row[ylo * ow + xlo..],
+                        ow,
+                        &src_plane[(q * g.h + iy0) * rw + m0..],
+                        s * rw,
+                        yhi - ylo,
+                        xhi - xlo,
+                    );
                 }
             }
         }
@@ -274,10 +321,16 @@ dispatch! {
                     let row = &col[r * ld..][..g.cols()];
                     let x0 = xlo * s + kj - p;
                     let (q, m0) = (x0 % s, x0 / s);
-                    for oy in ylo..yhi {
-                        let iy = oy * s + ki - p;
-                        let src = &row[oy * g.ow + xlo..oy * g.ow + xhi];
-                        add_run(&mut acc[(q * g.h + iy) * rw + m0..][..src.len()], src);
+                    if ylo < yhi {
+                        let iy0 = ylo * s + ki - p;
+                        add_runs(
+                            &mut acc[(q * g.h + iy0) * rw + m0..],
+                            s * rw,
+                            &row[ylo * g.ow + xlo..],
+                            g.ow,
+                            yhi - ylo,
+                            xhi - xlo,
+                        );
                     }
                 }
             }
@@ -635,19 +688,33 @@ mod tests {
     use super::*;
 
     #[test]
-    fn short_runs_copy_and_add_every_length() {
-        for n in 0..70 {
-            let src: Vec<f32> = (0..n + 5).map(|i| i as f32 + 0.5).collect();
-            let mut dst = vec![-1.0f32; n + 3];
-            copy_run(&mut dst[1..n + 1], &src[2..]);
-            assert_eq!(dst[0], -1.0, "n {n}: wrote before the run");
-            assert_eq!(&dst[1..n + 1], &src[2..n + 2], "n {n}: copy");
-            assert_eq!(dst[n + 1], -1.0, "n {n}: wrote after the run");
-            add_run(&mut dst[1..n + 1], &src[..n]);
-            for j in 0..n {
-                assert_eq!(dst[1 + j], src[2 + j] + src[j], "n {n}: add at {j}");
+    fn strided_runs_copy_and_add_every_length() {
+        for len in 0..70 {
+            for runs in [1usize, 3] {
+                let (ss, ds) = (len + 3, len + 2);
+                let src: Vec<f32> = (0..runs * ss + 1).map(|i| i as f32 + 0.5).collect();
+                let mut dst = vec![-1.0f32; runs * ds + 1];
+                copy_runs(&mut dst[1..], ds, &src[2..], ss, runs, len);
+                let in_run = |i: usize| i >= 1 && (i - 1) % ds < len && (i - 1) / ds < runs;
+                for (i, &v) in dst.iter().enumerate() {
+                    if in_run(i) {
+                        let (r, j) = ((i - 1) / ds, (i - 1) % ds);
+                        assert_eq!(v, src[2 + r * ss + j], "len {len} runs {runs}: copy at {i}");
+                    } else {
+                        assert_eq!(v, -1.0, "len {len} runs {runs}: wrote outside the runs at {i}");
+                    }
+                }
+                let before = dst.clone();
+                add_runs(&mut dst[1..], ds, &src, ss, runs, len);
+                for (i, (&v, &b)) in dst.iter().zip(&before).enumerate() {
+                    if in_run(i) {
+                        let (r, j) = ((i - 1) / ds, (i - 1) % ds);
+                        assert_eq!(v, b + src[r * ss + j], "len {len} runs {runs}: add at {i}");
+                    } else {
+                        assert_eq!(v, b, "len {len} runs {runs}: added outside the runs at {i}");
+                    }
+                }
             }
-            assert_eq!((dst[0], dst[n + 1]), (-1.0, -1.0), "n {n}: added outside the run");
         }
     }
 
