@@ -27,7 +27,7 @@
 
 use crate::gemm::{M, gemm};
 use crate::ops::{column_sums, slice, with_values};
-use crate::par::{MIN_PARALLEL_FLOPS, Shared, gemm_threads, lockstep, ranges, run_all, threads, zeros};
+use crate::par::{Aligned, MIN_PARALLEL_FLOPS, Shared, gemm_threads, lockstep, ranges, run_all, threads, zeros};
 use crate::simd::{dispatch, sigmoid, tanh};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 use std::ops::Range;
@@ -258,7 +258,7 @@ fn each<T: Send>(flops: usize, items: Vec<T>, f: impl Fn(T) + Sync) {
 struct LaneFwd {
     stash: LaneStash,
     /// `[H, 4n]` the lane's columns of `W_hh^T`.
-    wt: Vec<f32>,
+    wt: Aligned,
 }
 
 /// What a lane of the backward works on, for its `n` units.
@@ -269,7 +269,7 @@ struct LaneBwd {
     /// `[B, n]` the gradient of the cell state fed to the next step.
     dc: Vec<f32>,
     /// `[4H, n]` the lane's columns of `W_hh`, rows in the op's gate order.
-    wp: Vec<f32>,
+    wp: Aligned,
 }
 
 impl CustomOp3 for LstmSeq {
@@ -309,7 +309,7 @@ impl CustomOp3 for LstmSeq {
                 if s == 0 {
                     // The lane's columns of W_hh^T, its gates' start (bias + x W_ih^T) and its
                     // units of the initial cell state.
-                    *wt = vec![0f32; h * g];
+                    *wt = Aligned::zeros(h * g);
                     for q in 0..4 {
                         transpose(&w[(q * h + u0) * h..][..nu * h], nu, h, &mut wt[q * nu..], g);
                     }
@@ -420,11 +420,13 @@ impl CustomOp3 for LstmSeq {
                     if k == 0 {
                         *dh = vec![0f32; b * nu];
                         *dc = vec![0f32; b * nu];
-                        wp.reserve(g4 * nu);
+                        *wp = Aligned::zeros(g4 * nu);
+                        let mut rows = wp.chunks_exact_mut(nu);
                         for v in units {
                             for q in 0..4 {
                                 for j in v.clone() {
-                                    wp.extend_from_slice(&w[(q * h + j) * h + u0..][..nu]);
+                                    let row = rows.next().expect("4H rows");
+                                    row.copy_from_slice(&w[(q * h + j) * h + u0..][..nu]);
                                 }
                             }
                         }

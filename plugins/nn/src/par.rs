@@ -326,24 +326,65 @@ pub(crate) fn zeros(n: usize) -> Vec<f32> {
     v
 }
 
+/// Values to skip from the start of `v` for the rest to start on a 64-byte boundary (a cache
+/// line; `v` must have at least 15 values to spare).
+fn line_offset(v: &[f32]) -> usize {
+    (v.as_ptr() as usize).wrapping_neg() % 64 / std::mem::size_of::<f32>()
+}
+
+/// A zeroed buffer whose values start on a cache line. The `gemm` crate reads an operand it
+/// does not repack (a small GEMM's weights, as in the LSTM's steps) straight from memory, and
+/// one that started 16 bytes into a line ran at 46 GFLOP/s instead of 65 (AMD EPYC, one
+/// thread, `[16, 256] x [256, 1024]`); `malloc` gives 16-byte alignment.
+#[derive(Default)]
+pub(crate) struct Aligned {
+    buf: Vec<f32>,
+    off: usize,
+    len: usize,
+}
+
+impl Aligned {
+    /// `n` zeros.
+    pub fn zeros(n: usize) -> Self {
+        let buf = vec![0f32; n + 15];
+        let off = line_offset(&buf);
+        Aligned { buf, off, len: n }
+    }
+}
+
+impl std::ops::Deref for Aligned {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.buf[self.off..self.off + self.len]
+    }
+}
+
+impl std::ops::DerefMut for Aligned {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.buf[self.off..self.off + self.len]
+    }
+}
+
 thread_local! {
     static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Calls `f` with `N` scratch buffers of the given lengths, reused across calls on this
-/// thread. Their contents are arbitrary: callers overwrite (or zero) what they read.
+/// thread, each starting on a cache line (see [`Aligned`]). Their contents are arbitrary:
+/// callers overwrite (or zero) what they read.
 pub(crate) fn with_scratch<const N: usize, R>(lens: [usize; N], f: impl FnOnce([&mut [f32]; N]) -> R) -> R {
     let mut bufs: [Vec<f32>; N] = std::array::from_fn(|_| POOL.with(|p| p.borrow_mut().pop()).unwrap_or_default());
     for (b, &len) in bufs.iter_mut().zip(&lens) {
-        if b.len() < len {
-            b.resize(len, 0.0);
+        if b.len() < len + 15 {
+            b.resize(len + 15, 0.0);
         }
     }
     let r = {
         let mut it = bufs.iter_mut().zip(&lens);
         let slices: [&mut [f32]; N] = std::array::from_fn(|_| {
             let (b, &len) = it.next().expect("N buffers");
-            &mut b[..len]
+            let off = line_offset(b);
+            &mut b[off..off + len]
         });
         f(slices)
     };
@@ -361,6 +402,22 @@ pub(crate) fn with_scratch<const N: usize, R>(lens: [usize; N], f: impl FnOnce([
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn aligned_buffers_start_on_a_cache_line() {
+        for n in [0, 1, 17, 1000, 1 << 20] {
+            let mut a = Aligned::zeros(n);
+            assert_eq!(a.len(), n);
+            assert_eq!(a.as_ptr() as usize % 64, 0, "n {n}");
+            assert!(a.iter().all(|&v| v == 0.0));
+            a.iter_mut().for_each(|v| *v = 1.0);
+            with_scratch([n, 3], |[x, y]| {
+                assert_eq!((x.len(), y.len()), (n, 3));
+                assert_eq!(x.as_ptr() as usize % 64, 0, "scratch n {n}");
+                assert_eq!(y.as_ptr() as usize % 64, 0, "scratch 3");
+            });
+        }
+    }
 
     #[test]
     fn zeros_are_zero_at_every_size() {
