@@ -57,6 +57,54 @@ fn valid(len: usize, n: usize, kk: usize, s: usize, p: usize) -> (usize, usize) 
     (lo.min(hi), hi)
 }
 
+/// Where one kernel tap reads or writes (see [`taps`]).
+#[derive(Clone, Copy, Debug)]
+struct Tap {
+    /// The output rows `ylo..yhi` and columns `xlo..xhi` whose input lies in the image.
+    ylo: usize,
+    yhi: usize,
+    xlo: usize,
+    xhi: usize,
+    /// The offset, in a channel's phase planes (see [`split_phases`]), of the input that
+    /// output `(ylo, xlo)` reads.
+    src: usize,
+}
+
+impl Tap {
+    /// Whether any output of the tap lies in the image.
+    fn any(&self) -> bool {
+        self.ylo < self.yhi && self.xlo < self.xhi
+    }
+}
+
+/// The taps `(ki, kj)` of the kernel, `ki`-major: the same for every channel and sample, so
+/// computed once per image rather than once per im2col row.
+fn taps(g: &Geom) -> Vec<Tap> {
+    let (k, s, p) = (g.k, g.s, g.p);
+    let rw = if s == 1 { g.w } else { g.w.div_ceil(s) };
+    let mut out = Vec::with_capacity(k * k);
+    for ki in 0..k {
+        let (ylo, yhi) = valid(g.oh, g.h, ki, s, p);
+        for kj in 0..k {
+            let (xlo, xhi) = valid(g.ow, g.w, kj, s, p);
+            let mut t = Tap {
+                ylo,
+                yhi,
+                xlo,
+                xhi,
+                src: 0,
+            };
+            if t.any() {
+                let x0 = xlo * s + kj - p;
+                let (q, m0) = (x0 % s, x0 / s);
+                t.src = (q * g.h + ylo * s + ki - p) * rw + m0;
+            }
+            out.push(t);
+        }
+    }
+    out
+}
+
 /// Writes the im2col columns of `img` (`[c, h, w]`) into `col`: row `r` of the block starts at
 /// `col[r * ld]` and holds `oh * ow` values.
 pub(crate) fn im2col(g: &Geom, img: &[f32], col: &mut [f32], ld: usize) {
@@ -234,9 +282,10 @@ dispatch! {
     /// modulo the stride ([`split_phases`], into `phases`, at least [`phase_len`] values; unused
     /// for stride 1), so that every run of outputs copies a contiguous run of inputs.
     fn im2col_phased(g: &Geom, img: &[f32], col: &mut [f32], ld: usize, phases: &mut [f32]) {
-        let (k, s, p) = (g.k, g.s, g.p);
-        let n = g.cols();
-        let wq = g.w.div_ceil(s);
+        let s = g.s;
+        let (n, ow) = (g.cols(), g.ow);
+        let rw = if s == 1 { g.w } else { g.w.div_ceil(s) };
+        let taps = taps(g);
         for ci in 0..g.c {
             let plane = &img[ci * g.h * g.w..][..g.h * g.w];
             let src_plane: &[f32] = if s == 1 {
@@ -245,41 +294,27 @@ dispatch! {
                 split_phases(plane, g.h, g.w, s, phases);
                 phases
             };
-            let rw = if s == 1 { g.w } else { wq };
-            let ow = g.ow;
-            for ki in 0..k {
-                let (ylo, yhi) = valid(g.oh, g.h, ki, s, p);
-                for kj in 0..k {
-                    let (xlo, xhi) = valid(ow, g.w, kj, s, p);
-                    let r = (ci * k + ki) * k + kj;
-                    let row = &mut col[r * ld..][..n];
-                    if ylo >= yhi || xlo >= xhi {
-                        row.fill(0.0);
-                        continue;
-                    }
-                    // Zeros where the kernel tap falls in the padding, then one strided copy:
-                    // output row `oy` reads input row `oy * s + ki - p`, `s` rows of its phase
-                    // plane further for each output row.
+            for (t, tap) in taps.iter().enumerate() {
+                let row = &mut col[(ci * taps.len() + t) * ld..][..n];
+                if !tap.any() {
+                    row.fill(0.0);
+                    continue;
+                }
+                let Tap { ylo, yhi, xlo, xhi, src } = *tap;
+                // Zeros where the tap falls in the padding, then one strided copy: output row
+                // `oy` reads input row `oy * s + ki - p`, `s` rows of its phase plane further
+                // for each output row.
+                if ylo > 0 || yhi < g.oh {
                     row[..ylo * ow].fill(0.0);
                     row[yhi * ow..].fill(0.0);
-                    if xlo > 0 || xhi < ow {
-                        for oy in ylo..yhi {
-                            row[oy * ow..][..xlo].fill(0.0);
-                            row[oy * ow + xhi..(oy + 1) * ow].fill(0.0);
-                        }
-                    }
-                    let x0 = xlo * s + kj - p;
-                    let (q, m0) = (x0 % s, x0 / s);
-                    let iy0 = ylo * s + ki - p;
-                    copy_runs(
-                        &mut row[ylo * ow + xlo..],
-                        ow,
-                        &src_plane[(q * g.h + iy0) * rw + m0..],
-                        s * rw,
-                        yhi - ylo,
-                        xhi - xlo,
-                    );
                 }
+                if xlo > 0 || xhi < ow {
+                    for oy in ylo..yhi {
+                        row[oy * ow..][..xlo].fill(0.0);
+                        row[oy * ow + xhi..(oy + 1) * ow].fill(0.0);
+                    }
+                }
+                copy_runs(&mut row[ylo * ow + xlo..], ow, &src_plane[src..], s * rw, yhi - ylo, xhi - xlo);
             }
         }
     }
@@ -299,9 +334,9 @@ dispatch! {
     /// least [`phase_len`] values; unused for stride 1), which are then merged into each
     /// channel ([`merge_phases`]).
     fn col2im_phased(g: &Geom, col: &[f32], ld: usize, img: &mut [f32], phases: &mut [f32]) {
-        let (k, s, p) = (g.k, g.s, g.p);
-        let wq = g.w.div_ceil(s);
-        let rw = if s == 1 { g.w } else { wq };
+        let s = g.s;
+        let rw = if s == 1 { g.w } else { g.w.div_ceil(s) };
+        let taps = taps(g);
         for ci in 0..g.c {
             let plane = &mut img[ci * g.h * g.w..][..g.h * g.w];
             let acc: &mut [f32] = if s == 1 {
@@ -310,29 +345,13 @@ dispatch! {
                 phases.fill(0.0);
                 phases
             };
-            for ki in 0..k {
-                let (ylo, yhi) = valid(g.oh, g.h, ki, s, p);
-                for kj in 0..k {
-                    let (xlo, xhi) = valid(g.ow, g.w, kj, s, p);
-                    if xlo >= xhi {
-                        continue;
-                    }
-                    let r = (ci * k + ki) * k + kj;
-                    let row = &col[r * ld..][..g.cols()];
-                    let x0 = xlo * s + kj - p;
-                    let (q, m0) = (x0 % s, x0 / s);
-                    if ylo < yhi {
-                        let iy0 = ylo * s + ki - p;
-                        add_runs(
-                            &mut acc[(q * g.h + iy0) * rw + m0..],
-                            s * rw,
-                            &row[ylo * g.ow + xlo..],
-                            g.ow,
-                            yhi - ylo,
-                            xhi - xlo,
-                        );
-                    }
+            for (t, tap) in taps.iter().enumerate() {
+                if !tap.any() {
+                    continue;
                 }
+                let Tap { ylo, yhi, xlo, xhi, src } = *tap;
+                let row = &col[(ci * taps.len() + t) * ld..][..g.cols()];
+                add_runs(&mut acc[src..], s * rw, &row[ylo * g.ow + xlo..], g.ow, yhi - ylo, xhi - xlo);
             }
             if s != 1 {
                 merge_phases(phases, g.h, g.w, s, &mut img[ci * g.h * g.w..][..g.h * g.w]);
@@ -341,15 +360,21 @@ dispatch! {
     }
 }
 
+/// Applies `act` to `v` in place (inlined into the `dispatch!`ed callers).
+#[inline(always)]
+fn act_in_place(act: Act, v: &mut [f32]) {
+    match act {
+        Act::Identity => {}
+        // `if` rather than `max`, which would turn NaN into 0.
+        Act::Relu => v.iter_mut().for_each(|x| *x = if *x < 0.0 { 0.0 } else { *x }),
+        Act::Sigmoid => v.iter_mut().for_each(|x| *x = crate::simd::sigmoid(*x)),
+    }
+}
+
 dispatch! {
     /// Applies `act` to `v` in place.
     pub(crate) fn activate(act: Act, v: &mut [f32]) {
-        match act {
-            Act::Identity => {}
-            // `if` rather than `max`, which would turn NaN into 0.
-            Act::Relu => v.iter_mut().for_each(|x| *x = if *x < 0.0 { 0.0 } else { *x }),
-            Act::Sigmoid => v.iter_mut().for_each(|x| *x = crate::simd::sigmoid(*x)),
-        }
+        act_in_place(act, v)
     }
 }
 
@@ -397,15 +422,22 @@ fn gather(src: &[f32], c: usize, n: usize, nb: usize, dst: &mut [f32]) {
     }
 }
 
-/// The inverse of [`gather`], adding `bias[ci]` to every value when given.
-fn scatter(block: &[f32], c: usize, n: usize, nb: usize, bias: Option<&[f32]>, dst: &mut [f32]) {
-    for j in 0..nb {
-        for ci in 0..c {
-            let out = &mut dst[(j * c + ci) * n..][..n];
-            let src = &block[ci * nb * n + j * n..][..n];
-            match bias {
-                Some(b) => out.iter_mut().zip(src).for_each(|(o, v)| *o = v + b[ci]),
-                None => out.copy_from_slice(src),
+dispatch! {
+    /// The inverse of [`gather`], adding `bias[ci]` to every value when given and applying
+    /// `act` to each plane while it is in cache.
+    fn scatter(block: &[f32], c: usize, n: usize, nb: usize, bias: Option<&[f32]>, act: Act, dst: &mut [f32]) {
+        for j in 0..nb {
+            for ci in 0..c {
+                let out = &mut dst[(j * c + ci) * n..][..n];
+                let src = &block[ci * nb * n + j * n..][..n];
+                match bias {
+                    Some(b) => {
+                        let bc = b[ci];
+                        out.iter_mut().zip(src).for_each(|(o, v)| *o = v + bc);
+                    }
+                    None => out.copy_from_slice(src),
+                }
+                act_in_place(act, out);
             }
         }
     }
@@ -483,11 +515,11 @@ pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, 
                         plane.fill(bias[co]);
                     }
                     gemm(cout, n, kk, out, n, M::rows(w, kk), M::rows(col, ld), true, 1);
+                    activate(act, out);
                 } else {
                     gemm(cout, ld, kk, tmp, ld, M::rows(w, kk), M::rows(col, ld), false, 1);
-                    scatter(tmp, cout, n, nb, Some(bias), out);
+                    scatter(tmp, cout, n, nb, Some(bias), act, out);
                 }
-                activate(act, out);
                 n0 += nb;
             }
         });
@@ -661,7 +693,7 @@ pub(crate) fn conv_t_bwd(
                         gemm(cin, n, kk, out, n, M::rows(w, kk), M::rows(col, ld), false, 1);
                     } else {
                         gemm(cin, ld, kk, blk, ld, M::rows(w, kk), M::rows(col, ld), false, 1);
-                        scatter(blk, cin, n, nb, None, out);
+                        scatter(blk, cin, n, nb, None, Act::Identity, out);
                     }
                 }
                 if let Some(dwc) = dwc.as_deref_mut().filter(|d| !d.is_empty()) {
