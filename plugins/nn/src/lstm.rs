@@ -25,7 +25,7 @@
 //! `keep[b, t] * (h_t, c_t)`, so a 0 ends an episode. The initial state and `keep` get no
 //! gradient.
 
-use crate::gemm::{M, gemm};
+use crate::gemm::{M, gemm, gemm_cm};
 use crate::ops::{column_sums, slice, with_values};
 use crate::par::{Aligned, MIN_PARALLEL_FLOPS, Shared, gemm_threads, lockstep, ranges, run_all, threads, zeros};
 use crate::simd::{dispatch, sigmoid, tanh};
@@ -222,23 +222,13 @@ dispatch! {
 }
 
 dispatch! {
-    /// `wt [cols, rows] = w^T` (row stride `wt_rs`) for a row-major `w [rows, cols]`: 16 rows
-    /// at a time, so the writes are runs of 16 and the reads 16 sequential streams.
-    fn transpose(w: &[f32], rows: usize, cols: usize, wt: &mut [f32], wt_rs: usize) {
-        const R: usize = 16;
-        let full = rows / R * R;
-        for j0 in (0..full).step_by(R) {
-            let block: [&[f32]; R] = std::array::from_fn(|i| &w[(j0 + i) * cols..][..cols]);
-            for k in 0..cols {
-                let dst = &mut wt[k * wt_rs + j0..][..R];
-                for i in 0..R {
-                    dst[i] = block[i][k];
-                }
-            }
-        }
-        for j in full..rows {
-            for k in 0..cols {
-                wt[k * wt_rs + j] = w[j * cols + k];
+    /// `dst[r * cols + j] += src[j * rows + r]`: a column-major `[rows, cols]` block added
+    /// into a row-major one.
+    fn add_transposed(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+        let (src, dst) = (&src[..rows * cols], &mut dst[..rows * cols]);
+        for (r, row) in dst.chunks_exact_mut(cols).enumerate() {
+            for (j, d) in row.iter_mut().enumerate() {
+                *d += src[j * rows + r];
             }
         }
     }
@@ -257,8 +247,10 @@ fn each<T: Send>(flops: usize, items: Vec<T>, f: impl Fn(T) + Sync) {
 #[derive(Default)]
 struct LaneFwd {
     stash: LaneStash,
-    /// `[H, 4n]` the lane's columns of `W_hh^T`.
-    wt: Aligned,
+    /// `[4n, H]` the lane's rows of `W_hh`, in the op's gate order.
+    wl: Aligned,
+    /// `[4n, B]` a step's `h_{t-1} W_hh^T` for the lane's gates, column-major.
+    gt: Aligned,
 }
 
 /// What a lane of the backward works on, for its `n` units.
@@ -295,26 +287,36 @@ impl CustomOp3 for LstmSeq {
         let wibp = lane_rows(wib, ni + 1, h, &units);
         let mut prev_h = zeros(t * b * h);
         prev_h[..b * h].copy_from_slice(&self.h0);
+        // The same states unit-major (`[T, H, B]`), for the step's GEMM: with the batch on
+        // the columns of a column-major product, its 16 rows fill the microkernel's tiles.
+        let mut prev_ht = zeros(t * h * b);
+        for (r, row) in self.h0.chunks_exact(h).enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                prev_ht[j * b + r] = v;
+            }
+        }
         let mut y = zeros(b * t * h);
         let mut c = zeros(b * t * h);
         let work: Vec<Mutex<LaneFwd>> = units.iter().map(|_| Mutex::default()).collect();
         {
-            let (ph, ys, cs) = (Shared::new(&mut prev_h), Shared::new(&mut y), Shared::new(&mut c));
+            let (ph, pht) = (Shared::new(&mut prev_h), Shared::new(&mut prev_ht));
+            let (ys, cs) = (Shared::new(&mut y), Shared::new(&mut c));
             lockstep(units.len(), t, |l, s| {
                 let u = &units[l];
                 let (u0, nu) = (u.start, u.len());
                 let g = 4 * nu;
                 let mut guard = work[l].lock().expect("lane lock");
-                let LaneFwd { stash, wt } = &mut *guard;
+                let LaneFwd { stash, wl, gt } = &mut *guard;
                 if s == 0 {
-                    // The lane's columns of W_hh^T, its gates' start (bias + x W_ih^T) and its
+                    // The lane's rows of W_hh, its gates' start (bias + x W_ih^T) and its
                     // units of the initial cell state.
-                    *wt = Aligned::zeros(h * g);
+                    *wl = Aligned::zeros(g * h);
                     for q in 0..4 {
-                        transpose(&w[(q * h + u0) * h..][..nu * h], nu, h, &mut wt[q * nu..], g);
+                        wl[q * nu * h..][..nu * h].copy_from_slice(&w[(q * h + u0) * h..][..nu * h]);
                     }
-                    let wl = &wibp[4 * u0 * (ni + 1)..][..g * (ni + 1)];
-                    let bias: Vec<f32> = wl.chunks_exact(ni + 1).map(|row| row[ni]).collect();
+                    *gt = Aligned::zeros(g * b);
+                    let wi = &wibp[4 * u0 * (ni + 1)..][..g * (ni + 1)];
+                    let bias: Vec<f32> = wi.chunks_exact(ni + 1).map(|row| row[ni]).collect();
                     stash.gates = Vec::with_capacity(t * b * g);
                     for _ in 0..t * b {
                         stash.gates.extend_from_slice(&bias);
@@ -326,7 +328,7 @@ impl CustomOp3 for LstmSeq {
                         &mut stash.gates,
                         g,
                         M::rows(&xt, ni),
-                        M::t(wl, ni + 1),
+                        M::t(wi, ni + 1),
                         true,
                         1,
                     );
@@ -336,21 +338,17 @@ impl CustomOp3 for LstmSeq {
                     }
                     stash.tanh_c = vec![0f32; t * b * nu];
                 }
-                // SAFETY (all three `Shared`s): step `s` reads block `s` of `prev_h`, which
+                // SAFETY (all four `Shared`s): step `s` reads block `s` of `prev_ht`, which
                 // lanes write only in step `s - 1` (before the barrier), and each lane writes
-                // only its own units of block `s + 1` and of the rows of `y` and `c`.
-                let h_prev = unsafe { ph.read(s * b * h..(s + 1) * b * h) };
-                gemm(
-                    b,
-                    g,
-                    h,
-                    &mut stash.gates[s * b * g..][..b * g],
-                    g,
-                    M::rows(h_prev, h),
-                    M::rows(wt, g),
-                    true,
-                    1,
-                );
+                // only its own units of block `s + 1` of `prev_h` and `prev_ht` and of the
+                // rows of `y` and `c`.
+                let h_prev = unsafe { pht.read(s * h * b..(s + 1) * h * b) };
+                gemm_cm(b, g, h, gt, b, M::t(h_prev, b), M::t(wl, h), false, 1);
+                add_transposed(gt, b, g, &mut stash.gates[s * b * g..][..b * g]);
+                let mut next_ht = (s + 1 < t).then(|| {
+                    let at = (s + 1) * h * b + u0 * b;
+                    unsafe { pht.write(at..at + nu * b) }
+                });
                 for r in 0..b {
                     let i = s * b + r;
                     let at = (r * t + s) * h + u0;
@@ -363,7 +361,7 @@ impl CustomOp3 for LstmSeq {
                         yc,
                         &mut stash.tanh_c[i * nu..][..nu],
                     );
-                    if s + 1 < t {
+                    if let Some(next_ht) = next_ht.as_deref_mut() {
                         let k = self.keep(r, t, s);
                         let at = ((s + 1) * b + r) * h + u0;
                         let next_h = unsafe { ph.write(at..at + nu) };
@@ -371,6 +369,7 @@ impl CustomOp3 for LstmSeq {
                         for j in 0..nu {
                             next_h[j] = k * yh[j];
                             next_c[j] = k * yc[j];
+                            next_ht[j * b + r] = k * yh[j];
                         }
                     }
                 }
@@ -620,14 +619,15 @@ mod tests {
     }
 
     #[test]
-    fn transpose_matches_a_naive_one() {
-        for (rows, cols) in [(1, 1), (16, 3), (40, 7), (1024, 256), (33, 17)] {
-            let w: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
-            let mut wt = vec![-1.0; rows * cols];
-            transpose(&w, rows, cols, &mut wt, rows);
-            for j in 0..rows {
-                for k in 0..cols {
-                    assert_eq!(wt[k * rows + j], w[j * cols + k], "{rows}x{cols} at {j},{k}");
+    fn add_transposed_matches_a_naive_one() {
+        for (rows, cols) in [(1, 1), (16, 3), (5, 40), (16, 1024), (3, 17)] {
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let mut dst: Vec<f32> = (0..rows * cols).map(|i| 0.5 * i as f32).collect();
+            add_transposed(&src, rows, cols, &mut dst);
+            for r in 0..rows {
+                for j in 0..cols {
+                    let want = 0.5 * (r * cols + j) as f32 + src[j * rows + r];
+                    assert_eq!(dst[r * cols + j], want, "{rows}x{cols} at {r},{j}");
                 }
             }
         }
