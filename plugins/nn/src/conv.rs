@@ -11,6 +11,7 @@ use crate::Act;
 use crate::gemm::{M, gemm};
 use crate::par::{parts, ranges, run_all, run_pull, split_by_ranges, with_scratch, zeros};
 use crate::simd::dispatch;
+use std::mem::MaybeUninit;
 use std::sync::Mutex;
 
 /// Columns per GEMM: samples are batched until a block has at least this many.
@@ -422,10 +423,24 @@ fn gather(src: &[f32], c: usize, n: usize, nb: usize, dst: &mut [f32]) {
     }
 }
 
+/// `v`, every value of which has been written, as plain values.
+fn written(v: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    // SAFETY: the callers write every value of `v` first (`MaybeUninit<f32>` has the layout
+    // of `f32`).
+    unsafe { &mut *(v as *mut [MaybeUninit<f32>] as *mut [f32]) }
+}
+
+/// `v` viewed as possibly uninitialised values, for a function that only writes them.
+fn writable(v: &mut [f32]) -> &mut [MaybeUninit<f32>] {
+    // SAFETY: same layout; the view is only written with initialised values.
+    unsafe { &mut *(v as *mut [f32] as *mut [MaybeUninit<f32>]) }
+}
+
 dispatch! {
     /// The inverse of [`gather`], adding `bias[ci]` to every value when given and applying
     /// `act` to each plane while it is in cache.
-    fn scatter(block: &[f32], c: usize, n: usize, nb: usize, bias: Option<&[f32]>, act: Act, dst: &mut [f32]) {
+    /// `dst` may start uninitialised: every value of it is written.
+    fn scatter(block: &[f32], c: usize, n: usize, nb: usize, bias: Option<&[f32]>, act: Act, dst: &mut [MaybeUninit<f32>]) {
         for j in 0..nb {
             for ci in 0..c {
                 let out = &mut dst[(j * c + ci) * n..][..n];
@@ -433,11 +448,15 @@ dispatch! {
                 match bias {
                     Some(b) => {
                         let bc = b[ci];
-                        out.iter_mut().zip(src).for_each(|(o, v)| *o = v + bc);
+                        out.iter_mut().zip(src).for_each(|(o, v)| {
+                            o.write(v + bc);
+                        });
                     }
-                    None => out.copy_from_slice(src),
+                    None => out.iter_mut().zip(src).for_each(|(o, &v)| {
+                        o.write(v);
+                    }),
                 }
-                act_in_place(act, out);
+                act_in_place(act, written(out));
             }
         }
     }
@@ -496,7 +515,11 @@ fn reduce(mut partials: Vec<f32>, len: usize) -> Vec<f32> {
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cout: usize, act: Act) -> Vec<f32> {
     let (n, kk, img) = (g.cols(), g.rows(), g.img());
-    let mut y = zeros(b * cout * n);
+    // Every value of `y` is written below (bias then GEMM, or the scatter), so it is not
+    // zeroed first: a pass over the layer's output saved.
+    let mut y: Vec<MaybeUninit<f32>> = Vec::with_capacity(b * cout * n);
+    // SAFETY: `MaybeUninit` values need no initialisation.
+    unsafe { y.set_len(b * cout * n) };
     let rs = ranges(b, parts(2 * b * cout * n * kk, b));
     let items: Vec<_> = rs.iter().cloned().zip(split_by_ranges(&mut y, &rs, cout * n)).collect();
     run_all(items, |(range, ych)| {
@@ -512,8 +535,11 @@ pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, 
                 let out = &mut ych[(n0 - range.start) * cout * n..][..nb * cout * n];
                 if nb == 1 {
                     for (co, plane) in out.chunks_exact_mut(n).enumerate() {
-                        plane.fill(bias[co]);
+                        plane.iter_mut().for_each(|v| {
+                            v.write(bias[co]);
+                        });
                     }
+                    let out = written(out);
                     gemm(cout, n, kk, out, n, M::rows(w, kk), M::rows(col, ld), true, 1);
                     activate(act, out);
                 } else {
@@ -524,7 +550,10 @@ pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, 
             }
         });
     });
-    y
+    let mut y = std::mem::ManuallyDrop::new(y);
+    // SAFETY: the parts cover every sample, and each writes every value of its samples; the
+    // allocation is handed over whole (same layout, length and capacity).
+    unsafe { Vec::from_raw_parts(y.as_mut_ptr().cast::<f32>(), y.len(), y.capacity()) }
 }
 
 /// Which gradients to compute.
@@ -693,7 +722,7 @@ pub(crate) fn conv_t_bwd(
                         gemm(cin, n, kk, out, n, M::rows(w, kk), M::rows(col, ld), false, 1);
                     } else {
                         gemm(cin, ld, kk, blk, ld, M::rows(w, kk), M::rows(col, ld), false, 1);
-                        scatter(blk, cin, n, nb, None, Act::Identity, out);
+                        scatter(blk, cin, n, nb, None, Act::Identity, writable(out));
                     }
                 }
                 if let Some(dwc) = dwc.as_deref_mut().filter(|d| !d.is_empty()) {
