@@ -1,5 +1,7 @@
 //! 2-D convolution and transposed convolution (NCHW, square kernels, no dilation, one group)
-//! as im2col / col2im around one GEMM per block of samples, forward and backward.
+//! as im2col / col2im around one GEMM per block of samples, forward and backward (the
+//! convolution's forward runs the direct kernel of [`crate::direct`] instead where the CPU
+//! has AVX2 and FMA).
 //!
 //! Both ops share one geometry: a *big* image `[c, h, w]` and the *small* grid `[oh, ow]` a
 //! stride-`s`, padding-`p`, kernel-`k` convolution of it produces. A convolution reads the big
@@ -424,7 +426,7 @@ fn gather(src: &[f32], c: usize, n: usize, nb: usize, dst: &mut [f32]) {
 }
 
 /// `v`, every value of which has been written, as plain values.
-fn written(v: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+pub(crate) fn written(v: &mut [MaybeUninit<f32>]) -> &mut [f32] {
     // SAFETY: the callers write every value of `v` first (`MaybeUninit<f32>` has the layout
     // of `f32`).
     unsafe { &mut *(v as *mut [MaybeUninit<f32>] as *mut [f32]) }
@@ -511,9 +513,28 @@ fn reduce(mut partials: Vec<f32>, len: usize) -> Vec<f32> {
 }
 
 /// Convolution forward: `x [b, g.c, g.h, g.w]`, `w [cout, g.c, k, k]`, `bias [cout]` to
-/// `y [b, cout, g.oh, g.ow]`, then `act`.
+/// `y [b, cout, g.oh, g.ow]`, then `act`: the direct kernel ([`crate::direct`]) on a CPU with
+/// AVX2 and FMA, im2col and GEMM ([`conv2d_fwd_im2col`]) elsewhere.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cout: usize, act: Act) -> Vec<f32> {
+    if crate::direct::available() {
+        crate::direct::conv2d_fwd(x, w, bias, b, g, cout, act)
+    } else {
+        conv2d_fwd_im2col(x, w, bias, b, g, cout, act)
+    }
+}
+
+/// [`conv2d_fwd`] as im2col and GEMM, blocks of samples at a time.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv2d_fwd_im2col(
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    b: usize,
+    g: Geom,
+    cout: usize,
+    act: Act,
+) -> Vec<f32> {
     let (n, kk, img) = (g.cols(), g.rows(), g.img());
     // Every value of `y` is written below (bias then GEMM, or the scatter), so it is not
     // zeroed first: a pass over the layer's output saved.

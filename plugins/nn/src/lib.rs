@@ -4,7 +4,9 @@
 //! with a backward, so they mix freely with candle's own ops and autograd:
 //!
 //! - [`conv2d`] and [`conv_transpose2d`] (NCHW, square kernels, bias and activation fused):
-//!   im2col / col2im around one GEMM per block of samples, forward and backward;
+//!   im2col / col2im around one GEMM per block of samples, forward and backward, except the
+//!   forward of [`conv2d`] on a CPU with AVX2 and FMA, which is a direct convolution (a GEMM
+//!   microkernel that reads the image through a table of offsets: no im2col matrix);
 //! - [`linear`]: a fully connected layer as one op;
 //! - [`squared_error_sum`]: a reconstruction loss as one op;
 //! - [`mixture_nll`]: a mixture-density network's loss as one op, and [`mdn_rnn_loss`]: the
@@ -20,7 +22,9 @@
 //! candle path.
 //!
 //! GEMMs go through the `gemm` crate (what candle uses), which picks the widest SIMD the CPU
-//! has at run time (AVX-512 on the development machines); the element-wise loops here are
+//! has at run time (AVX-512 on the first development machines, AVX2 on the later ones); the
+//! direct convolution is AVX2 and FMA intrinsics (a 16 x 6 tile, as the `gemm` crate's AVX2
+//! microkernel); the element-wise loops here are
 //! compiled for AVX-512, AVX2 and the baseline and chosen the same way. Threads are rayon's
 //! global pool, so `RAYON_NUM_THREADS` sets them; an op splits its batch into parts that the
 //! threads pull (the calling thread among them), the LSTM splits its hidden units between the
@@ -31,6 +35,7 @@
 
 mod adam;
 mod conv;
+mod direct;
 mod gemm;
 mod linear;
 mod lstm;
