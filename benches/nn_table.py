@@ -1,7 +1,12 @@
 """Prints benches/nn.sh's tables from the JSON lines of the Rust and PyTorch runs.
 
-python3 benches/nn_table.py --threads 2 --ours ours.jsonl --torch torch.jsonl [--candle candle.jsonl]
-Standard library only.
+python3 benches/nn_table.py --threads 2 --ours ours-r1.jsonl [ours-r2.jsonl ...]
+    --torch torch-r1.jsonl [torch-r2.jsonl ...] [--candle candle.jsonl]
+
+With several rounds (ours and PyTorch run back to back in each, the rounds one after the
+other), a time is the median over the rounds of each round's median, and a ratio is the
+median over the rounds of the ratio within each round, with its range: pairing the runs of
+a round cancels the slow drift of a shared machine's speed. Standard library only.
 """
 
 import argparse
@@ -19,6 +24,33 @@ def load(path):
                     j = json.loads(line)
                     out[j["row"]] = j
     return out
+
+
+def median(v):
+    v = sorted(v)
+    n = len(v)
+    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+
+
+def merge(runs):
+    """One dict of rows from several rounds: each row's `ms` is the median of the rounds'."""
+    out = {}
+    for key in {k for r in runs for k in r}:
+        have = [r[key] for r in runs if key in r]
+        j = dict(have[0])
+        j["ms"] = median([h["ms"] for h in have])
+        out[key] = j
+    return out
+
+
+def paired_ratio(ours_runs, torch_runs, key):
+    """Median (and range) over the rounds of ours / PyTorch within each round, as text."""
+    rs = [o[key]["ms"] / t[key]["ms"] for o, t in zip(ours_runs, torch_runs) if key in o and key in t and t[key]["ms"]]
+    if not rs:
+        return "-"
+    if len(rs) == 1:
+        return f"{rs[0]:.2f}"
+    return f"{median(rs):.2f} ({min(rs):.2f}-{max(rs):.2f})"
 
 
 def cpu():
@@ -57,11 +89,16 @@ def fmt_ms(ms):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, required=True)
-    ap.add_argument("--ours", required=True)
-    ap.add_argument("--torch", required=True)
+    ap.add_argument("--ours", required=True, nargs="+", help="one JSON-lines file per round")
+    ap.add_argument("--torch", required=True, nargs="+", help="one per round, in the same order")
     ap.add_argument("--candle")
     o = ap.parse_args()
-    ours, torch, candle = load(o.ours), load(o.torch), load(o.candle)
+    if len(o.ours) != len(o.torch):
+        ap.error(f"{len(o.ours)} rounds of ours but {len(o.torch)} of PyTorch")
+    ours_runs, torch_runs = [load(p) for p in o.ours], [load(p) for p in o.torch]
+    ours, torch, candle = merge(ours_runs), merge(torch_runs), load(o.candle)
+    ratio_of = lambda key: paired_ratio(ours_runs, torch_runs, key)  # noqa: E731
+    rounds = len(o.ours)
     get = lambda d, r: d.get(r, {}).get("ms")  # noqa: E731
 
     model, mhz, flags = cpu()
@@ -73,7 +110,11 @@ def main():
     peak = peak_core * o.threads
     print(f"\n### {o.threads} thread(s); CPU: {model}, {mhz:.0f} MHz (nominal), "
           f"{'AVX-512' if lanes == 16 else 'AVX2' if lanes == 8 else 'SSE'}; "
-          f"peak {peak:.0f} GFLOP/s f32 on {o.threads} core(s) ({peak_core:.0f} per core, 2 FMA units assumed)\n")
+          f"peak {peak:.0f} GFLOP/s f32 on {o.threads} core(s) ({peak_core:.0f} per core, 2 FMA units assumed)")
+    if rounds > 1:
+        print(f"\n{rounds} rounds, ours then PyTorch in each: times are medians over the rounds; "
+              "ratios are the median (range) of the rounds' ratios")
+    print()
 
     rows = [
         ("vae_train_b32", "VAE forward+backward+Adam, batch 32"),
@@ -90,7 +131,7 @@ def main():
         a, t = get(ours, key), get(torch, key)
         if key == "adam_vae" and key in ours:
             name += f" ({ours[key].get('items', 0) / 1e6:.2f}M)"
-        ratio = f"{a / t:.2f}" if a and t else "-"
+        ratio = ratio_of(key)
         c = f" {fmt_ms(get(candle, key))} |" if has_candle else ""
         print(f"| {name} | {fmt_ms(a)} |{c} {fmt_ms(t)} | {ratio} |")
 
@@ -101,7 +142,7 @@ def main():
         a, t = get(ours, key), get(torch, key)
         n = ours.get(key, {}).get("items")
         unit = f" ({n} frames)" if key == "vae_epoch" else f" ({n} sequences of 32 steps, batches of 16)"
-        ratio = f"{a / t:.2f}" if a and t else "-"
+        ratio = ratio_of(key)
         print(f"| {name}{unit if n else ''} | {fmt_ms(a)} | {fmt_ms(t)} | {ratio} |")
     for key, name in [
         ("encode_all", "encoding all frames (batches of 528)"),
@@ -112,7 +153,8 @@ def main():
         for d in (ours, torch):
             j = d.get(key)
             fps.append(j["items"] / j["ms"] * 1e3 if j and j.get("items") else None)
-        ratio = f"{fps[1] / fps[0]:.2f}" if all(fps) else "-"
+        # PyTorch's rate over ours is our time over PyTorch's: the same ratio as above.
+        ratio = ratio_of(key) if all(fps) else "-"
         show = lambda v: f"{v:,.0f} frames/s" if v else "-"  # noqa: E731
         print(f"| {name} | {show(fps[0])} | {show(fps[1])} | {ratio} |")
 
