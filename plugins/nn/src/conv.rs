@@ -1,7 +1,7 @@
 //! 2-D convolution and transposed convolution (NCHW, square kernels, no dilation, one group)
 //! as im2col / col2im around one GEMM per block of samples, forward and backward (the
 //! convolution's forward runs the direct kernel of [`crate::direct`] instead where the CPU
-//! has AVX2 and FMA).
+//! has AVX2 and FMA but not AVX-512).
 //!
 //! Both ops share one geometry: a *big* image `[c, h, w]` and the *small* grid `[oh, ow]` a
 //! stride-`s`, padding-`p`, kernel-`k` convolution of it produces. A convolution reads the big
@@ -514,10 +514,10 @@ fn reduce(mut partials: Vec<f32>, len: usize) -> Vec<f32> {
 
 /// Convolution forward: `x [b, g.c, g.h, g.w]`, `w [cout, g.c, k, k]`, `bias [cout]` to
 /// `y [b, cout, g.oh, g.ow]`, then `act`: the direct kernel ([`crate::direct`]) on a CPU with
-/// AVX2 and FMA, im2col and GEMM ([`conv2d_fwd_im2col`]) elsewhere.
+/// AVX2 and FMA but not AVX-512, im2col and GEMM ([`conv2d_fwd_im2col`]) elsewhere.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv2d_fwd(x: &[f32], w: &[f32], bias: &[f32], b: usize, g: Geom, cout: usize, act: Act) -> Vec<f32> {
-    if crate::direct::available() {
+    if crate::direct::preferred() {
         crate::direct::conv2d_fwd(x, w, bias, b, g, cout, act)
     } else {
         conv2d_fwd_im2col(x, w, bias, b, g, cout, act)

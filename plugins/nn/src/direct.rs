@@ -29,7 +29,7 @@ const NR: usize = 6;
 /// next ones: 16 tiles of 6 positions read a few tens of KiB of the image (in L1/L2).
 const CHUNK_TILES: usize = 16;
 
-/// Whether this CPU runs the direct kernel (AVX2 and FMA).
+/// Whether this CPU can run the direct kernel (AVX2 and FMA).
 pub(crate) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -38,6 +38,23 @@ pub(crate) fn available() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
+    }
+}
+
+/// Whether the convolution forward takes the direct kernel here: where it runs and the CPU
+/// has no AVX-512. The kernel is AVX2; on an AVX-512 CPU the `gemm` crate's 512-bit kernels
+/// behind im2col keep the forward, as measured there before this kernel existed (the direct
+/// kernel has not been measured on such a CPU).
+pub(crate) fn preferred() -> bool {
+    available() && {
+        #[cfg(target_arch = "x86_64")]
+        {
+            !std::is_x86_feature_detected!("avx512f")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
     }
 }
 

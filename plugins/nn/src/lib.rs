@@ -5,8 +5,9 @@
 //!
 //! - [`conv2d`] and [`conv_transpose2d`] (NCHW, square kernels, bias and activation fused):
 //!   im2col / col2im around one GEMM per block of samples, forward and backward, except the
-//!   forward of [`conv2d`] on a CPU with AVX2 and FMA, which is a direct convolution (a GEMM
-//!   microkernel that reads the image through a table of offsets: no im2col matrix);
+//!   forward of [`conv2d`] on a CPU with AVX2 and FMA but not AVX-512, which is a direct
+//!   convolution (a GEMM microkernel that reads the image through a table of offsets: no
+//!   im2col matrix; on AVX-512 the `gemm` crate's 512-bit kernels keep it);
 //! - [`linear`]: a fully connected layer as one op;
 //! - [`squared_error_sum`]: a reconstruction loss as one op;
 //! - [`mixture_nll`]: a mixture-density network's loss as one op, and [`mdn_rnn_loss`]: the
