@@ -344,55 +344,40 @@ unsafe fn tile((kk, taps, w, src, bias): Args<'_>, out: Out<'_>) {
     use std::arch::x86_64::*;
     // SAFETY: the caller's contract.
     unsafe {
-        let b0 = _mm256_loadu_ps(bias);
-        let b1 = _mm256_loadu_ps(bias.add(8));
-        let (mut a00, mut a01, mut a10, mut a11, mut a20, mut a21) = (b0, b1, b0, b1, b0, b1);
-        let (mut a30, mut a31, mut a40, mut a41, mut a50, mut a51) = (b0, b1, b0, b1, b0, b1);
-        let [s0, s1, s2, s3, s4, s5] = *src;
+        // 6 positions x 2 halves of the 16 channels: 12 accumulators, kept in registers.
+        let mut lo = [_mm256_loadu_ps(bias); NR];
+        let mut hi = [_mm256_loadu_ps(bias.add(8)); NR];
         for t in 0..kk {
             let o = *taps.add(t) as usize;
             let w0 = _mm256_loadu_ps(w.add(t * MR));
             let w1 = _mm256_loadu_ps(w.add(t * MR + 8));
-            let v = _mm256_broadcast_ss(&*s0.add(o));
-            a00 = _mm256_fmadd_ps(w0, v, a00);
-            a01 = _mm256_fmadd_ps(w1, v, a01);
-            let v = _mm256_broadcast_ss(&*s1.add(o));
-            a10 = _mm256_fmadd_ps(w0, v, a10);
-            a11 = _mm256_fmadd_ps(w1, v, a11);
-            let v = _mm256_broadcast_ss(&*s2.add(o));
-            a20 = _mm256_fmadd_ps(w0, v, a20);
-            a21 = _mm256_fmadd_ps(w1, v, a21);
-            let v = _mm256_broadcast_ss(&*s3.add(o));
-            a30 = _mm256_fmadd_ps(w0, v, a30);
-            a31 = _mm256_fmadd_ps(w1, v, a31);
-            let v = _mm256_broadcast_ss(&*s4.add(o));
-            a40 = _mm256_fmadd_ps(w0, v, a40);
-            a41 = _mm256_fmadd_ps(w1, v, a41);
-            let v = _mm256_broadcast_ss(&*s5.add(o));
-            a50 = _mm256_fmadd_ps(w0, v, a50);
-            a51 = _mm256_fmadd_ps(w1, v, a51);
+            for q in 0..NR {
+                let v = _mm256_broadcast_ss(&*src[q].add(o));
+                lo[q] = _mm256_fmadd_ps(w0, v, lo[q]);
+                hi[q] = _mm256_fmadd_ps(w1, v, hi[q]);
+            }
         }
         match out {
             Out::Tile(acc) => {
-                let p = acc.as_mut_ptr().cast::<f32>();
-                for (i, v) in [a00, a01, a10, a11, a20, a21, a30, a31, a40, a41, a50, a51]
-                    .into_iter()
-                    .enumerate()
-                {
-                    _mm256_storeu_ps(p.add(i * 8), v);
+                for q in 0..NR {
+                    let p = acc[q].as_mut_ptr();
+                    _mm256_storeu_ps(p, lo[q]);
+                    _mm256_storeu_ps(p.add(8), hi[q]);
                 }
             }
             Out::Plane { at, stride, relu } => {
                 let z = _mm256_setzero_ps();
-                let mut lo = [a00, a10, a20, a30, a40, a50, z, z];
-                let mut hi = [a01, a11, a21, a31, a41, a51, z, z];
+                let mut l8 = [z; 8];
+                let mut h8 = [z; 8];
+                l8[..NR].copy_from_slice(&lo);
+                h8[..NR].copy_from_slice(&hi);
                 if relu {
                     // max(0, v) is v when v is NaN (the second operand), as the reference.
-                    lo.iter_mut()
-                        .chain(hi.iter_mut())
+                    l8.iter_mut()
+                        .chain(h8.iter_mut())
                         .for_each(|v| *v = _mm256_max_ps(z, *v));
                 }
-                for (half, rows) in [lo, hi].into_iter().enumerate() {
+                for (half, rows) in [l8, h8].into_iter().enumerate() {
                     let cols = transpose8(rows);
                     for (r, v) in cols.into_iter().enumerate() {
                         let p = at.add((half * 8 + r) * stride);
