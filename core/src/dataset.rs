@@ -168,6 +168,27 @@ pub fn read_chunk(path: &Path) -> Result<(ChunkHeader, Vec<Episode>)> {
     Ok((header, episodes))
 }
 
+/// Reads only the header of a chunk file (its episode lengths, spaces and env).
+pub fn read_header(path: &Path) -> Result<ChunkHeader> {
+    use std::io::Read;
+    let bad = |why: String| Error::Io(format!("{} is not a valid dataset chunk: {why}", path.display()));
+    let mut f = std::fs::File::open(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
+    let mut head = [0u8; 12];
+    f.read_exact(&mut head).map_err(|e| bad(format!("{e}")))?;
+    if &head[..8] != MAGIC {
+        return Err(bad("it does not start with WMRUNDS1".into()));
+    }
+    let hlen = u32::from_le_bytes(head[8..12].try_into().expect("4 bytes")) as usize;
+    let mut body = Vec::new();
+    f.take(hlen as u64)
+        .read_to_end(&mut body)
+        .map_err(|e| bad(format!("{e}")))?;
+    if body.len() != hlen {
+        return Err(bad(format!("truncated header ({} of {hlen} bytes)", body.len())));
+    }
+    serde_json::from_slice(&body).map_err(|e| bad(format!("header: {e}")))
+}
+
 /// The chunk files of a dataset directory, in order.
 pub fn chunk_paths(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)

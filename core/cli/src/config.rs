@@ -51,6 +51,9 @@ pub struct RunSection {
     /// Apply the presets of the policy and env (see [`crate::presets`]) under this config.
     /// Default true; a run directory's `config.toml` has them applied already and says false.
     pub presets: bool,
+    /// Which preset: `driving` (the recipe that drives, default) or `paper` (the paper's
+    /// loop); see [`crate::presets`]. `--preset NAME` sets it.
+    pub preset: String,
     /// Load this world-model checkpoint before training (skips pretraining). Default none.
     pub world_model_checkpoint: Option<String>,
     /// Brownian episodes recorded to pretrain the world model before PPO (0 = no
@@ -75,6 +78,19 @@ pub struct RunSection {
     pub imagination_temperature: f64,
     /// Predicted done probability above which an imagined episode terminates. Default 0.5.
     pub imagination_done_threshold: f64,
+    /// End a training episode (as truncated, so it is bootstrapped) after this many env steps
+    /// in a row without a positive reward (carracing: without a new tile); 0 = never.
+    /// Evaluation always runs the unmodified env. Default 0 (the carracing presets set it).
+    pub stall_steps: u64,
+    /// Evaluate the deterministic policy every this many iterations (and at the end) on
+    /// `eval_episodes` held-out tracks (`eval/...` metrics; the best-scoring agent is kept
+    /// as `checkpoints/best`); 0 = never. Default 0 (the carracing presets set it).
+    pub eval_every: usize,
+    /// Episodes of each evaluation during training. Default 20.
+    pub eval_episodes: usize,
+    /// Seed of the first evaluation episode during training (episode i: `eval_seed + i`),
+    /// apart from training seeds and from `wmrun eval`'s default range. Default 2,000,000.
+    pub eval_seed: u64,
     /// Write TensorBoard event files into `<run>/tensorboard`. Default true.
     pub tensorboard: bool,
     /// Rollout workers in other processes or on other machines (`[run.workers]`).
@@ -140,6 +156,7 @@ impl Default for RunSection {
             return_window: 100,
             progress: true,
             presets: true,
+            preset: "driving".into(),
             world_model_checkpoint: None,
             pretrain_episodes: 0,
             pretrain_vae_epochs: 1,
@@ -151,6 +168,10 @@ impl Default for RunSection {
             imagination_starts: 64,
             imagination_temperature: 1.0,
             imagination_done_threshold: 0.5,
+            stall_steps: 0,
+            eval_every: 0,
+            eval_episodes: 20,
+            eval_seed: 2_000_000,
             tensorboard: true,
             workers: WorkersSection::default(),
         }
@@ -168,11 +189,22 @@ impl RunSection {
             ("world_model_batch", self.world_model_batch),
             ("imagination_horizon", self.imagination_horizon),
             ("imagination_starts", self.imagination_starts),
+            ("eval_episodes", self.eval_episodes),
         ];
         for (k, v) in positive {
             if v == 0 {
                 return Err(Error::config(format!("run.{k}"), "must be at least 1"));
             }
+        }
+        if !crate::presets::NAMES.contains(&self.preset.as_str()) {
+            return Err(Error::config(
+                "run.preset",
+                format!(
+                    "unknown preset `{}` (expected one of: {})",
+                    self.preset,
+                    crate::presets::NAMES.join(", ")
+                ),
+            ));
         }
         if self.total_steps == 0 {
             return Err(Error::config("run.total_steps", "must be at least 1"));
@@ -338,9 +370,21 @@ impl RunConfig {
                 })
             };
             let (env, policy) = (name("env", &o.env), name("policy", &o.policy));
-            let wm_chosen = o.world_model.is_some() || table.get("world_model").is_some();
+            let preset_name = match table.get("run").and_then(|r| r.get("preset")) {
+                None => "driving".to_string(),
+                Some(toml::Value::String(s)) => s.clone(),
+                Some(_) => return Err(Error::config("run.preset", "must be a string")),
+            };
+            // A `[world_model]` section without a name only sets keys of the preset's.
+            let wm_choice = o.world_model.clone().or_else(|| {
+                table
+                    .get("world_model")
+                    .and_then(|w| w.get("name"))
+                    .and_then(|n| n.as_str())
+                    .map(String::from)
+            });
             if let (Some(env), Some(policy)) = (env, policy) {
-                let mut base = crate::presets::preset(&env, &policy, wm_chosen);
+                let mut base = crate::presets::preset(&env, &policy, wm_choice.as_deref(), &preset_name)?;
                 merge(&mut base, table);
                 table = base;
             }

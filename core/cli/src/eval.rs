@@ -1,33 +1,93 @@
-//! `wmrun eval`: runs a trained agent on fresh seeded episodes with its deterministic policy,
-//! reports mean ± std of the return, and can record an episode as an animated GIF.
+//! `wmrun eval`: runs a trained agent on held-out seeded episodes, by default with its
+//! deterministic policy, in a vector env on every core, and reports the return's mean, std,
+//! min, max and (for envs that declare a `reward_threshold`, carracing's 900) the share of
+//! episodes at or above it; the report is also written as JSON (`eval.json` in the run
+//! directory). It can record an episode as an animated GIF.
+//!
+//! **Seeds.** Episode `i` is seeded `seed + i`, whatever the number of envs or threads (each
+//! env of the vector plays episodes `j, j + E, j + 2E, ...` from its own list of seeds), so
+//! the same seed range gives the same report. The default range starts at 1,000,000.
+//! Training episodes are seeded by [`wm_core::vec_env::episode_seed`] (a SplitMix64 hash of
+//! the run seed, the env index and the episode index, spread over all 2^64 values), and
+//! pretraining's first episodes by `(run.seed ^ 0x70726574) + i`; before it runs, eval
+//! computes every training episode seed the run's checkpoint accounts for and refuses a range
+//! that contains one.
+//!
+//! **The env** is the run's env config as trained, minus what only training uses:
+//! `run.stall_steps` never applies here, and episodes run to the env's own end (carracing:
+//! 1000 frames or a finished lap).
 
 use crate::config::{Overrides, RunConfig};
 use crate::registry::Registry;
-use crate::train::build;
+use crate::train::{Agent, make_agent, make_envs, reset_rows};
+use serde::Serialize;
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
-use wm_core::{ActMode, EnvExt, Error, Result, Tensor};
+use wm_core::vec_env::episode_seed;
+use wm_core::{ActMode, Env, EnvSpec, Error, Info, Result, Tensor, TensorView, TensorViewMut, Transition, VecEnv};
+
+/// The seed of the first evaluation episode by default.
+pub const DEFAULT_SEED: u64 = 1_000_000;
 
 /// Evaluation settings.
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
     /// Episodes to run.
     pub episodes: usize,
-    /// Seed of the first episode; episode `i` uses `seed + i`. The default (1,000,000) keeps
-    /// evaluation tracks apart from training seeds.
+    /// Seed of the first episode; episode `i` uses `seed + i`.
     pub seed: u64,
     /// Record the first episode's `render()` frames as a GIF here.
     pub record: Option<PathBuf>,
-    /// Longest episode (a safety net for envs without a time limit).
+    /// Longest episode in env steps (a safety net for envs without a time limit).
     pub max_steps: u64,
+    /// Envs stepped together (0: as many as the episodes, at most 20).
+    pub num_envs: usize,
+    /// Threads stepping them (0: every core).
+    pub threads: usize,
+    /// Sample actions from the policy instead of taking its most likely ones.
+    pub stochastic: bool,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions {
+            episodes: 10,
+            seed: DEFAULT_SEED,
+            record: None,
+            max_steps: 100_000,
+            num_envs: 0,
+            threads: 0,
+            stochastic: false,
+            progress: true,
+        }
+    }
 }
 
 /// Results of an evaluation.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize)]
 pub struct EvalReport {
-    /// Return of each episode.
+    /// The run directory.
+    pub run: String,
+    /// The checkpoint evaluated (`checkpoints/iter-N`).
+    pub checkpoint: String,
+    /// Env steps the agent had trained for at that checkpoint.
+    pub trained_env_steps: u64,
+    /// The env's id.
+    pub env: String,
+    /// Seeds `seed..seed + episodes`.
+    pub seed: u64,
+    /// Whether actions were the policy's most likely ones.
+    pub deterministic: bool,
+    /// Return of each episode, in seed order.
     pub returns: Vec<f64>,
-    /// Length of each episode.
+    /// Length of each episode in env steps.
     pub lengths: Vec<u64>,
+    /// The env's declared `reward_threshold` (carracing: 900), if any.
+    pub threshold: Option<f64>,
+    /// Training episode seeds checked against the range (0 when the checkpoint has none).
+    pub training_seeds_checked: usize,
 }
 
 impl EvalReport {
@@ -38,10 +98,146 @@ impl EvalReport {
         let var = self.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
         (mean, var.sqrt())
     }
+
+    /// The lowest and highest return.
+    pub fn min_max(&self) -> (f64, f64) {
+        self.returns
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
+                (lo.min(r), hi.max(r))
+            })
+    }
+
+    /// The share of episodes with a return at or above the threshold, if there is one.
+    pub fn share_solved(&self) -> Option<f64> {
+        let t = self.threshold?;
+        Some(self.returns.iter().filter(|&&r| r >= t).count() as f64 / self.returns.len().max(1) as f64)
+    }
+
+    /// The one-line summary `wmrun eval` prints.
+    pub fn summary(&self) -> String {
+        let (mean, std) = self.mean_std();
+        let (lo, hi) = self.min_max();
+        let solved = match (self.threshold, self.share_solved()) {
+            (Some(t), Some(s)) => format!(", {:.0}% at >= {t}", 100.0 * s),
+            _ => String::new(),
+        };
+        format!(
+            "{}: {} episodes, return {mean:.1} +- {std:.1} (min {lo:.1}, max {hi:.1}{solved}); {} policy, seeds {}..{}",
+            self.run,
+            self.returns.len(),
+            if self.deterministic {
+                "deterministic"
+            } else {
+                "stochastic"
+            },
+            self.seed,
+            self.seed + self.returns.len() as u64
+        )
+    }
+
+    /// The report as pretty JSON, with the summary statistics added.
+    pub fn to_json(&self) -> Result<String> {
+        let mut v = serde_json::to_value(self)?;
+        let (mean, std) = self.mean_std();
+        let (lo, hi) = self.min_max();
+        let m = v.as_object_mut().expect("a struct is an object");
+        m.insert("mean".into(), mean.into());
+        m.insert("std".into(), std.into());
+        m.insert("min".into(), lo.into());
+        m.insert("max".into(), hi.into());
+        if let Some(s) = self.share_solved() {
+            m.insert("share_at_threshold".into(), s.into());
+        }
+        Ok(serde_json::to_string_pretty(&v)?)
+    }
 }
 
-/// Evaluates the agent stored in `run_dir`.
+/// Plays the episodes of a list of seeds, one after the other, then repeats the last one
+/// (whose extra episodes the caller ignores); truncates an episode at `max_steps`.
+struct SeedList {
+    inner: Box<dyn Env>,
+    seeds: Vec<u64>,
+    next: usize,
+    steps: u64,
+    max_steps: u64,
+}
+
+impl Env for SeedList {
+    fn spec(&self) -> EnvSpec {
+        self.inner.spec()
+    }
+
+    fn reset(&mut self, _seed: Option<u64>, options: &Info, obs: TensorViewMut<'_>) -> Result<Info> {
+        let seed = self.seeds[self.next.min(self.seeds.len() - 1)];
+        self.next += 1;
+        self.steps = 0;
+        self.inner.reset(Some(seed), options, obs)
+    }
+
+    fn step(&mut self, action: TensorView<'_>, obs: TensorViewMut<'_>) -> Result<Transition> {
+        let mut t = self.inner.step(action, obs)?;
+        self.steps += 1;
+        if self.steps >= self.max_steps && !t.done() {
+            t.truncated = true;
+        }
+        Ok(t)
+    }
+
+    fn render(&mut self, frame: TensorViewMut<'_>) -> Result<()> {
+        self.inner.render(frame)
+    }
+
+    fn close(&mut self) -> Result<()> {
+        self.inner.close()
+    }
+}
+
+/// The training episode seeds a run's checkpoint accounts for: every episode each local env
+/// started, and pretraining's first seeded episodes.
+fn training_seeds(config: &RunConfig, ckpt: &Path) -> HashSet<u64> {
+    let mut seeds = HashSet::new();
+    let Ok(text) = std::fs::read_to_string(ckpt.join("trainer.json")) else {
+        return seeds;
+    };
+    let Ok(st) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return seeds;
+    };
+    let envs = st.get("envs").and_then(|e| e.as_array()).cloned().unwrap_or_default();
+    for (i, e) in envs.iter().enumerate() {
+        let last = e.get("episode").and_then(|k| k.as_u64()).unwrap_or(0);
+        for k in 0..=last {
+            seeds.insert(episode_seed(config.run.seed, i, k));
+        }
+    }
+    if config.run.pretrain_episodes > 0 {
+        let base = config.run.seed ^ 0x7072_6574;
+        for i in 0..config.run.num_envs.min(config.run.pretrain_episodes) {
+            seeds.insert(base.wrapping_add(i as u64));
+        }
+    }
+    seeds
+}
+
+fn trained_steps(ckpt: &Path) -> u64 {
+    std::fs::read_to_string(ckpt.join("trainer.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("env_steps").and_then(|s| s.as_u64()))
+        .unwrap_or(0)
+}
+
+/// Evaluates the agent stored in `run_dir` (its latest checkpoint).
 pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<EvalReport> {
+    let ckpt = crate::train::latest_checkpoint(run_dir)?;
+    eval_checkpoint(registry, run_dir, &ckpt, opts)
+}
+
+/// Evaluates the agent of checkpoint directory `ckpt` of the run in `run_dir`.
+pub fn eval_checkpoint(registry: &Registry, run_dir: &Path, ckpt: &Path, opts: &EvalOptions) -> Result<EvalReport> {
+    if opts.episodes == 0 {
+        return Err(Error::config("--episodes", "must be at least 1"));
+    }
     let cfg_path = run_dir.join("config.toml");
     if !cfg_path.exists() {
         return Err(Error::Io(format!(
@@ -50,51 +246,159 @@ pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<E
         )));
     }
     let mut config = RunConfig::load(Some(&cfg_path), &Overrides::default())?;
-    config.run.env_threads = 1;
-    let (venv, mut agent) = build(registry, &mut config, 1)?;
-    drop(venv);
-    agent.load(&crate::train::latest_checkpoint(run_dir)?)?;
-    let (entry, env_config) = registry.lookup(wm_core::PluginKind::Env, &config.env.name, &config.env.config)?;
-    let mut env = wm_core::EnvGuard::new(entry.make_env(&env_config)?)?;
-    let mut report = EvalReport {
-        returns: Vec::new(),
-        lengths: Vec::new(),
+    let training = training_seeds(&config, ckpt);
+    let end = opts
+        .seed
+        .checked_add(opts.episodes as u64)
+        .ok_or_else(|| Error::config("--seed", "seed + episodes passes the largest seed (2^64 - 1)"))?;
+    if let Some(s) = (opts.seed..end).find(|s| training.contains(s)) {
+        return Err(Error::config(
+            "--seed",
+            format!(
+                "seed {s} of the range {}..{end} was a training episode of this run: pick another --seed \
+                 (the default range starts at {DEFAULT_SEED})",
+                opts.seed
+            ),
+        ));
+    }
+    let envs_config = config.clone();
+    let probe = make_envs(registry, &mut config, 1)?;
+    let spec = probe[0].spec();
+    drop(probe);
+    let mut agent = make_agent(registry, &mut config, &spec)?;
+    agent.load(ckpt)?;
+    let (returns, lengths) = play(registry, &envs_config, &mut agent, opts)?;
+    let threshold = spec.metadata.get("reward_threshold").and_then(|t| t.as_f64());
+    Ok(EvalReport {
+        run: run_dir.display().to_string(),
+        checkpoint: ckpt.file_name().unwrap_or_default().to_string_lossy().into_owned(),
+        trained_env_steps: trained_steps(ckpt),
+        env: spec.id.clone(),
+        seed: opts.seed,
+        deterministic: !opts.stochastic,
+        returns,
+        lengths,
+        threshold,
+        training_seeds_checked: training.len(),
+    })
+}
+
+/// Plays `opts.episodes` seeded episodes of `config`'s env (unwrapped: no training-only
+/// limits) with `agent`, in a vector env; returns each episode's return and length, in seed
+/// order. The agent's models are only read.
+pub fn play(
+    registry: &Registry,
+    config: &RunConfig,
+    agent: &mut Agent,
+    opts: &EvalOptions,
+) -> Result<(Vec<f64>, Vec<u64>)> {
+    let mut config = config.clone();
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let n = match opts.num_envs {
+        0 => opts.episodes.min(20),
+        k => k.min(opts.episodes),
     };
+    let threads = match opts.threads {
+        0 => cores,
+        t => t,
+    }
+    .min(n);
+    let envs = make_envs(registry, &mut config, n)?;
+    let spec = envs[0].spec();
+    // Env j plays episodes j, j + n, j + 2n, ...
+    let per_env: Vec<Vec<u64>> = (0..n)
+        .map(|j| (j..opts.episodes).step_by(n).map(|i| opts.seed + i as u64).collect())
+        .collect();
+    let wrapped: Vec<Box<dyn Env>> = envs
+        .into_iter()
+        .zip(&per_env)
+        .map(|(inner, seeds)| {
+            Box::new(SeedList {
+                inner,
+                seeds: seeds.clone(),
+                next: 0,
+                steps: 0,
+                max_steps: opts.max_steps.max(1),
+            }) as Box<dyn Env>
+        })
+        .collect();
+    let mut venv = VecEnv::new(wrapped, threads)?;
+    venv.reset(None)?;
+    let mut state = match &mut agent.world_model {
+        Some(wm) => Some(wm.initial_state(n)?),
+        None => None,
+    };
+    let mut returns = vec![f64::NAN; opts.episodes];
+    let mut lengths = vec![0u64; opts.episodes];
+    let mut done_count = vec![0usize; n];
+    let mut left = opts.episodes;
     let mut frames: Vec<Tensor> = Vec::new();
-    for ep in 0..opts.episodes {
-        let (mut obs, _) = env.reset_owned(Some(opts.seed + ep as u64))?;
-        let mut state = match &mut agent.world_model {
-            Some(wm) => Some(wm.initial_state(1)?),
-            None => None,
+    let recording = opts.record.is_some() && spec.render_size.is_some();
+    if opts.record.is_some() && !recording {
+        return Err(Error::Unsupported(format!(
+            "env `{}` does not render: --record needs it",
+            spec.id
+        )));
+    }
+    let bar = crate::train::progress_bar(
+        opts.episodes as u64,
+        opts.progress,
+        "{spinner} eval [{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, ETA {eta}) {msg}",
+    );
+    let mut rng_seed = opts.seed ^ 0x6576_616c;
+    while left > 0 {
+        if recording && done_count[0] == 0 {
+            frames.push(venv.render(0)?);
+        }
+        let obs = venv.observations().clone();
+        let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
+        let mode = if opts.stochastic {
+            rng_seed = rng_seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ActMode::Stochastic { seed: rng_seed }
+        } else {
+            ActMode::Deterministic
         };
-        let record = ep == 0 && opts.record.is_some();
-        let (mut ret, mut len) = (0.0, 0u64);
-        loop {
-            if record {
-                frames.push(env.render_owned()?);
-            }
-            let batch = Tensor::stack(&[obs.view()])?;
-            let (x, z) = agent.inputs(batch.view(), state.as_ref())?;
-            let out = agent.policy.act(x.view(), ActMode::Deterministic)?;
-            let action = out.actions.view().row(0)?.to_tensor();
-            if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
-                *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
-            }
-            let (next, t) = env.step_owned(&action)?;
-            obs = next;
-            ret += t.reward;
-            len += 1;
-            if t.done() || len >= opts.max_steps {
-                break;
+        let out = agent.policy.act(x.view(), mode)?;
+        if out.actions.shape().first() != Some(&n) {
+            return Err(Error::Shape(format!(
+                "policy `{}` returned actions of shape {:?} for {n} inputs",
+                config.policy.name,
+                out.actions.shape()
+            )));
+        }
+        if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
+            *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
+        }
+        let step = venv.step(out.actions.view())?;
+        let done_rows: Vec<usize> = (0..n).filter(|&i| step.done(i)).collect();
+        for ep in venv.drain_episodes() {
+            let j = ep.env_index;
+            let k = done_count[j];
+            done_count[j] += 1;
+            if k < per_env[j].len() {
+                let i = j + k * n;
+                returns[i] = ep.episode_return;
+                lengths[i] = ep.length;
+                left -= 1;
+                bar.inc(1);
             }
         }
-        report.returns.push(ret);
-        report.lengths.push(len);
+        if let (Some(wm), Some(s)) = (&mut agent.world_model, &mut state)
+            && !done_rows.is_empty()
+        {
+            let fresh = wm.initial_state(n)?;
+            reset_rows(s, &fresh, &done_rows)?;
+        }
     }
+    bar.finish_and_clear();
+    venv.close()?;
     if let Some(path) = &opts.record {
-        write_gif(path, &frames, 5)?;
+        let fps = spec.metadata.get("render_fps").and_then(|f| f.as_f64()).unwrap_or(20.0);
+        write_gif(path, &frames, (100.0 / fps).round().clamp(2.0, 100.0) as u16)?;
     }
-    Ok(report)
+    Ok((returns, lengths))
 }
 
 /// Writes RGB `[h, w, 3]` frames as a looping GIF (`delay_cs` hundredths of a second per

@@ -18,6 +18,7 @@ pub mod presets;
 pub mod registry;
 pub(crate) mod rollout;
 pub mod serve;
+pub mod stall;
 pub mod train;
 pub mod train_wm;
 pub mod workers;

@@ -9,7 +9,7 @@ use wm_core::check::{
 use wm_core::plugin::Json;
 use wm_core::{Error, PluginKind, PolicyContext, Result, WorldModelContext};
 use wmrun::config::{Overrides, RunConfig, parse_value, set_dotted};
-use wmrun::eval::{EvalOptions, eval};
+use wmrun::eval::EvalOptions;
 use wmrun::registry::{Entry, Registry};
 
 /// Train driving agents with world models.
@@ -153,6 +153,13 @@ struct TrainArgs {
     /// Override a config key, e.g. `--set run.seed=3 --set env.discrete=true` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
+    /// The preset the defaults come from: `driving` (default: the recipe that drives) or
+    /// `paper` (the paper's loop); the same as `--set run.preset=NAME`.
+    #[arg(long, value_name = "NAME")]
+    preset: Option<String>,
+    /// The run seed (the same as `--set run.seed=N`).
+    #[arg(long)]
+    seed: Option<u64>,
     /// Continue the run in this directory from its last checkpoint (its config.toml is used;
     /// `--set run.total_steps=N` trains it further).
     #[arg(long, value_name = "RUN_DIR")]
@@ -166,8 +173,9 @@ struct EvalArgs {
     /// Episodes to evaluate.
     #[arg(long, default_value_t = 10)]
     episodes: usize,
-    /// Seed of the first episode (episode i uses seed + i).
-    #[arg(long, default_value_t = 1_000_000)]
+    /// Seed of the first episode (episode i uses seed + i); ranges that hold a training
+    /// episode's seed are refused.
+    #[arg(long, default_value_t = wmrun::eval::DEFAULT_SEED)]
     seed: u64,
     /// Record the first episode as an animated GIF.
     #[arg(long, value_name = "FILE.gif")]
@@ -175,6 +183,22 @@ struct EvalArgs {
     /// Stop an episode after this many steps.
     #[arg(long, default_value_t = 100_000)]
     max_steps: u64,
+    /// Envs stepped together (0: as many as the episodes, at most 20).
+    #[arg(long, default_value_t = 0)]
+    num_envs: usize,
+    /// Threads stepping them (0: every core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Sample actions instead of taking the policy's most likely ones.
+    #[arg(long)]
+    stochastic: bool,
+    /// Which checkpoint: `latest` (default) or `best` (the best-scoring one of the evaluations
+    /// during training, `run.eval_every`), or a directory name under `checkpoints/`.
+    #[arg(long, default_value = "latest")]
+    checkpoint: String,
+    /// Where to write the report as JSON (default: eval.json in the run directory).
+    #[arg(long, value_name = "FILE.json")]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -226,11 +250,16 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<ExitCode> {
     let registry = || Registry::with_plugins(&cli.plugins);
     let t = &cli.train;
-    let has_train_args =
-        t.env.is_some() || t.policy.is_some() || t.world_model.is_some() || t.config.is_some() || !t.sets.is_empty();
+    let has_train_args = t.env.is_some()
+        || t.policy.is_some()
+        || t.world_model.is_some()
+        || t.config.is_some()
+        || t.preset.is_some()
+        || t.seed.is_some()
+        || !t.sets.is_empty();
     if cli.command.is_some() && has_train_args {
         return Err(Error::other(
-            "training options (--env, --policy, --world-model, --config, --set) go after the subcommand, e.g. `wmrun train --env reach --policy random`",
+            "training options (--env, --policy, --world-model, --config, --preset, --seed, --set) go after the subcommand, e.g. `wmrun train --env reach --policy random`",
         ));
     }
     match cli.command {
@@ -249,16 +278,30 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 seed: a.seed,
                 record: a.record.clone(),
                 max_steps: a.max_steps,
+                num_envs: a.num_envs,
+                threads: a.threads,
+                stochastic: a.stochastic,
+                progress: true,
             };
-            let r = eval(&registry()?, &a.run, &opts)?;
-            let (mean, std) = r.mean_std();
-            println!(
-                "{}: {} episodes, return {mean:.2} +- {std:.2} (deterministic policy, seeds {}..{})",
-                a.run.display(),
-                r.returns.len(),
-                a.seed,
-                a.seed + a.episodes as u64
-            );
+            let start = std::time::Instant::now();
+            let ckpt = match a.checkpoint.as_str() {
+                "latest" => wmrun::train::latest_checkpoint(&a.run)?,
+                name => {
+                    let p = a.run.join("checkpoints").join(name);
+                    if !p.join("policy.ckpt").exists() {
+                        return Err(Error::config(
+                            "--checkpoint",
+                            format!("{} holds no checkpoint (policy.ckpt)", p.display()),
+                        ));
+                    }
+                    p
+                }
+            };
+            let r = wmrun::eval::eval_checkpoint(&registry()?, &a.run, &ckpt, &opts)?;
+            println!("{} [{:.1} s]", r.summary(), start.elapsed().as_secs_f64());
+            let json = a.json.clone().unwrap_or_else(|| a.run.join("eval.json"));
+            wm_core::write_atomic(&json, r.to_json()?.as_bytes())?;
+            println!("wrote {}", json.display());
             if let Some(p) = &a.record {
                 println!("recorded episode 0 to {}", p.display());
             }
@@ -295,12 +338,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Some(Command::Serve(a)) => wmrun::serve::serve(&registry()?, a),
         Some(Command::Worker(a)) => wmrun::workers::worker(&registry()?, a),
         Some(Command::Config(a)) => {
-            let overrides = Overrides {
-                env: a.env,
-                policy: a.policy,
-                world_model: a.world_model,
-                sets: a.sets,
-            };
+            let overrides = a.overrides();
             let mut config = RunConfig::load(a.config.as_deref(), &overrides)?;
             let r = registry()?;
             wmrun::train::build(&r, &mut config, 1)?;
@@ -411,13 +449,35 @@ fn run(cli: Cli) -> Result<ExitCode> {
     }
 }
 
+impl TrainArgs {
+    /// The overrides these arguments make (`--preset` and `--seed` come first among the
+    /// `--set`s, so an explicit `--set` of the same key wins).
+    fn overrides(&self) -> Overrides {
+        let mut sets = Vec::new();
+        if let Some(p) = &self.preset {
+            sets.push(format!("run.preset={}", toml::Value::String(p.clone())));
+        }
+        if let Some(s) = self.seed {
+            sets.push(format!("run.seed={s}"));
+        }
+        sets.extend(self.sets.iter().cloned());
+        Overrides {
+            env: self.env.clone(),
+            policy: self.policy.clone(),
+            world_model: self.world_model.clone(),
+            sets,
+        }
+    }
+}
+
 fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
-    let overrides = Overrides {
-        env: a.env,
-        policy: a.policy,
-        world_model: a.world_model,
-        sets: a.sets,
-    };
+    if a.resume.is_some() && (a.preset.is_some() || a.seed.is_some()) {
+        return Err(wm_core::Error::config(
+            "--resume",
+            "a resumed run keeps its preset and seed",
+        ));
+    }
+    let overrides = a.overrides();
     let s = match &a.resume {
         Some(dir) => {
             let mut total = None;

@@ -1,35 +1,100 @@
 //! Presets: the settings a policy (and env) are meant to run with, applied under the user's
-//! config (every key the user sets wins; `run.presets = false` turns them off). `wmrun
-//! config` prints the result, so nothing here is hidden.
+//! config (every key the user sets wins; `run.presets = false` turns them off). They are
+//! TOML files in `core/cli/presets/`, compiled in, that anyone can read and copy; `wmrun
+//! config` prints the resolved result, so nothing here is hidden.
 //!
-//! | policy | env | preset |
-//! | --- | --- | --- |
-//! | `ppo-latent`, `ppo-pixels` | `carracing`, `gym:CarRacing-v3` | the paper's PPO scale: 12 envs x 500 steps, 300,000 env steps, checkpoints every 5 iterations |
-//! | `ppo-latent` | `carracing`, `gym:CarRacing-v3` (when no world model is chosen) | the paper's loop: world model `vae-mdnrnn`, pretrained on 24 Brownian episodes (one epoch each phase), updated every 10 iterations, imagination on |
-//! | `ppo-latent` | `carracing` | 64x64 frames for the VAE (World Models' size) |
-//! | `ppo-pixels` | `carracing` | the paper's baseline input: 4 stacked 96x96 grayscale frames |
+//! `run.preset` (or `--preset NAME`) picks one of two:
+//!
+//! | env | policy | `driving` (default) | `paper` |
+//! | --- | --- | --- | --- |
+//! | `carracing` | `ppo-latent` | `carracing-ppo-latent.toml`: the recipe that drives (action repeat 4, discrete actions, `[z, h]` features, a well-pretrained and then fixed world model, PPO that can learn a critic; 2M frames) | `carracing-ppo-latent-paper.toml`: the paper's loop (`[z, ẑ]`, world model refit every 10 iterations, imagination) |
+//! | `carracing` | `ppo-pixels` | `carracing-ppo-pixels.toml`: the pixel baseline under the same env, PPO and frame budget | `carracing-ppo-pixels-paper.toml`: the paper's baseline |
+//! | `gym:CarRacing-*` | either | `car-ppo-paper.toml` (both names) | the same |
+//!
+//! A world model other than `vae-mdnrnn` chosen by the user (`--world-model`, or a
+//! `[world_model]` section naming another) drops the preset's `[world_model]` section and its
+//! world-model run keys; `--world-model none` drops them too.
 
-/// The preset table for `env` and `policy`; `world_model_chosen` is true when the user
-/// named a world model (or `none`), which then replaces the preset's.
-pub fn preset(env: &str, policy: &str, world_model_chosen: bool) -> toml::Table {
-    let car = env == "carracing" || env.starts_with("gym:CarRacing");
-    let mut text = String::new();
-    if car && (policy == "ppo-latent" || policy == "ppo-pixels") {
-        text.push_str("[run]\nnum_envs = 12\nrollout_steps = 500\ntotal_steps = 300000\ncheckpoint_every = 5\n");
-        if policy == "ppo-latent" && !world_model_chosen {
-            text.push_str("world_model_every = 10\nimagination = true\npretrain_episodes = 24\n");
+use wm_core::{Error, Result};
+
+/// The preset names `run.preset` takes.
+pub const NAMES: [&str; 2] = ["driving", "paper"];
+
+/// The run keys that only make sense with the preset's world model.
+const WORLD_MODEL_KEYS: [&str; 6] = [
+    "pretrain_episodes",
+    "pretrain_vae_epochs",
+    "pretrain_rnn_epochs",
+    "world_model_every",
+    "imagination",
+    "world_model_seq_len",
+];
+
+/// The text of the preset file for `env`, `policy` and preset `name` (`None`: no preset).
+pub fn file(env: &str, policy: &str, name: &str) -> Result<Option<(&'static str, &'static str)>> {
+    if !NAMES.contains(&name) {
+        return Err(Error::config(
+            "run.preset",
+            format!("unknown preset `{name}` (expected one of: {})", NAMES.join(", ")),
+        ));
+    }
+    let paper = name == "paper";
+    Ok(match (env, policy) {
+        ("carracing", "ppo-latent") if paper => Some((
+            "carracing-ppo-latent-paper.toml",
+            include_str!("../presets/carracing-ppo-latent-paper.toml"),
+        )),
+        ("carracing", "ppo-latent") => Some((
+            "carracing-ppo-latent.toml",
+            include_str!("../presets/carracing-ppo-latent.toml"),
+        )),
+        ("carracing", "ppo-pixels") if paper => Some((
+            "carracing-ppo-pixels-paper.toml",
+            include_str!("../presets/carracing-ppo-pixels-paper.toml"),
+        )),
+        ("carracing", "ppo-pixels") => Some((
+            "carracing-ppo-pixels.toml",
+            include_str!("../presets/carracing-ppo-pixels.toml"),
+        )),
+        (e, "ppo-latent" | "ppo-pixels") if e.starts_with("gym:CarRacing") => {
+            Some(("car-ppo-paper.toml", include_str!("../presets/car-ppo-paper.toml")))
+        }
+        _ => None,
+    })
+}
+
+/// The preset table for `env`, `policy` and preset `name`. `world_model` is the world model
+/// the user chose, if any (`Some("none")` for none).
+pub fn preset(env: &str, policy: &str, world_model: Option<&str>, name: &str) -> Result<toml::Table> {
+    let Some((file, text)) = file(env, policy, name)? else {
+        return Ok(toml::Table::new());
+    };
+    let mut table: toml::Table = toml::from_str(text).map_err(|e| Error::other(format!("preset {file}: {e}")))?;
+    let gym_latent = env.starts_with("gym:CarRacing") && policy == "ppo-latent";
+    if gym_latent && world_model.is_none() {
+        let extra: toml::Table = toml::from_str(
+            "[run]\nworld_model_every = 10\nimagination = true\npretrain_episodes = 24\n\
+             [world_model]\nname = \"vae-mdnrnn\"\n",
+        )
+        .expect("valid TOML");
+        for (k, v) in extra {
+            match (table.get_mut(&k), v) {
+                (Some(toml::Value::Table(t)), toml::Value::Table(v)) => t.extend(v),
+                (_, v) => {
+                    table.insert(k, v);
+                }
+            }
         }
     }
-    if car && policy == "ppo-latent" && !world_model_chosen {
-        text.push_str("[world_model]\nname = \"vae-mdnrnn\"\n");
+    if world_model.is_some_and(|w| w != "vae-mdnrnn") {
+        table.remove("world_model");
+        if let Some(toml::Value::Table(run)) = table.get_mut("run") {
+            for k in WORLD_MODEL_KEYS {
+                run.remove(k);
+            }
+        }
     }
-    if env == "carracing" && policy == "ppo-latent" {
-        text.push_str("[env]\nframe_size = 64\n");
-    }
-    if env == "carracing" && policy == "ppo-pixels" {
-        text.push_str("[env]\ngrayscale = true\nframe_stack = 4\n");
-    }
-    toml::from_str(&text).expect("presets are valid TOML")
+    Ok(table)
 }
 
 #[cfg(test)]
@@ -47,13 +112,68 @@ mod tests {
     }
 
     #[test]
-    fn paper_loop_for_ppo_latent_on_carracing() {
+    fn every_preset_file_parses_and_resolves() {
+        for env in ["carracing", "gym:CarRacing-v3"] {
+            for policy in ["ppo-latent", "ppo-pixels"] {
+                for name in super::NAMES {
+                    let c = load(env, policy, &[&format!("run.preset=\"{name}\"")], None);
+                    assert_eq!(c.run.preset, name);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_driving_recipe_is_the_default_for_ppo_latent_on_carracing() {
         let c = load("carracing", "ppo-latent", &[], None);
-        assert_eq!(c.world_model.as_ref().unwrap().name, "vae-mdnrnn");
+        let wm = c.world_model.as_ref().unwrap();
+        assert_eq!(wm.name, "vae-mdnrnn");
+        assert_eq!(wm.config["features"], "z_h");
+        assert!(!c.run.imagination);
+        assert_eq!(c.run.world_model_every, 0);
+        assert_eq!(c.run.pretrain_episodes, 60);
+        assert_eq!(c.run.stall_steps, 25);
+        assert_eq!(c.env.config["frame_skip"], 4);
+        assert_eq!(c.env.config["max_steps"], 250);
+        assert_eq!(c.env.config["continuous"], false);
+        assert_eq!(c.policy.config["clip_vloss"], false);
+        assert_eq!(c.policy.config["normalize_inputs"], true);
+        // The frame budget: pretraining episodes plus decisions times the repeat.
+        let frames = c.run.pretrain_episodes as u64 * 1000 + c.run.total_steps * 4;
+        assert!(frames <= 2_000_000, "{frames}");
+        // The same with the world model named on the command line.
+        let named = load("carracing", "ppo-latent", &[], Some("vae-mdnrnn"));
+        assert_eq!(named.run, c.run);
+        assert_eq!(named.world_model, c.world_model);
+    }
+
+    #[test]
+    fn paper_preset_is_the_papers_loop() {
+        let c = load("carracing", "ppo-latent", &["run.preset=\"paper\""], None);
+        let wm = c.world_model.as_ref().unwrap();
+        assert_eq!(wm.name, "vae-mdnrnn");
+        assert_eq!(wm.config["features"], "z_zhat");
         assert!(c.run.imagination);
         assert_eq!(c.run.world_model_every, 10);
         assert_eq!((c.run.num_envs, c.run.rollout_steps), (12, 500));
         assert_eq!(c.env.config["frame_size"], 64);
+        assert!(c.env.config.get("frame_skip").is_none());
+        assert!(c.policy.config.get("clip_vloss").is_none());
+    }
+
+    #[test]
+    fn unknown_preset_names_the_key() {
+        let o = Overrides {
+            env: Some("carracing".into()),
+            policy: Some("ppo-latent".into()),
+            sets: vec!["run.preset=\"fast\"".into()],
+            ..Default::default()
+        };
+        let e = RunConfig::from_toml_str("", &o).unwrap_err();
+        assert!(
+            e.to_string().contains("run.preset") && e.to_string().contains("paper"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -69,12 +189,17 @@ mod tests {
         let c = load("carracing", "ppo-latent", &[], Some("none"));
         assert!(c.world_model.is_none());
         assert!(!c.run.imagination);
+        assert_eq!(c.run.pretrain_episodes, 0);
         let c = load("carracing", "ppo-pixels", &["run.presets=false"], None);
         assert_eq!(c.run.num_envs, 4);
         assert_eq!(c.env.config, serde_json::json!({}));
         let c = load("carracing", "ppo-pixels", &[], None);
         assert_eq!(c.env.config["frame_stack"], 4);
+        assert_eq!(c.env.config["frame_skip"], 4);
         let c = load("reach", "ppo-latent", &[], None);
         assert!(c.world_model.is_none() && !c.run.imagination);
+        let c = load("gym:CarRacing-v3", "ppo-latent", &[], None);
+        assert_eq!(c.world_model.as_ref().unwrap().name, "vae-mdnrnn");
+        assert!(c.run.imagination);
     }
 }

@@ -73,6 +73,24 @@ pub fn make_envs(registry: &Registry, config: &mut RunConfig, num_envs: usize) -
         .collect()
 }
 
+/// Builds `num_envs` training envs: [`make_envs`], each behind a
+/// [`crate::stall::StallLimit`] when `run.stall_steps > 0`.
+pub fn training_envs(
+    registry: &Registry,
+    config: &mut RunConfig,
+    num_envs: usize,
+) -> Result<Vec<Box<dyn wm_core::Env>>> {
+    let envs = make_envs(registry, config, num_envs)?;
+    let limit = config.run.stall_steps;
+    Ok(if limit == 0 {
+        envs
+    } else {
+        envs.into_iter()
+            .map(|e| Box::new(crate::stall::StallLimit::new(e, limit)) as Box<dyn wm_core::Env>)
+            .collect()
+    })
+}
+
 /// Builds the world model and policy of a config for an env of `spec`, resolving every
 /// plugin config.
 pub fn make_agent(registry: &Registry, config: &mut RunConfig, spec: &EnvSpec) -> Result<Agent> {
@@ -322,6 +340,12 @@ struct TrainerState {
     /// `[N, S]` world-model states, flattened (empty without a world model).
     wm_state: Vec<f32>,
     wall_time_s: f64,
+    /// The best evaluation mean so far (`run.eval_every`), whose agent is `checkpoints/best`.
+    #[serde(default)]
+    best_eval: Option<f64>,
+    /// Seconds spent in evaluations during training (not in `wall_time_s`).
+    #[serde(default)]
+    eval_time_s: f64,
 }
 
 const TRAINER_FORMAT: &str = "wmrun-trainer-v1";
@@ -476,6 +500,41 @@ fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> Result<PathB
         },
     )?;
     Ok(ckpt)
+}
+
+/// Evaluation seconds of this process (those before a resume are already out of the saved
+/// wall time).
+fn eval_time_since(eval_time: f64, saved: &Option<TrainerState>) -> f64 {
+    eval_time - saved.as_ref().map_or(0.0, |s| s.eval_time_s)
+}
+
+/// Saves `agent` as `<run>/checkpoints/best`, replacing the previous best only once the new
+/// one is complete.
+fn save_best(agent: &Agent, dir: &Path) -> Result<()> {
+    let root = dir.join("checkpoints");
+    let tmp = root.join("best.tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    agent.save(&tmp)?;
+    let best = root.join("best");
+    let old = root.join("best.old");
+    let _ = std::fs::remove_dir_all(&old);
+    if best.exists() {
+        std::fs::rename(&best, &old).map_err(|e| Error::Io(format!("cannot replace {}: {e}", best.display())))?;
+    }
+    std::fs::rename(&tmp, &best).map_err(|e| Error::Io(format!("cannot write {}: {e}", best.display())))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// Env steps recorded for pretraining in `<run>/pretrain/data` (0 if there is none).
+fn pretrain_steps(dir: &Path) -> u64 {
+    let data = dir.join("pretrain").join("data");
+    wm_core::dataset::chunk_paths(&data)
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|p| wm_core::dataset::read_header(p).ok())
+        .map(|h| h.episode_lengths.iter().map(|&n| n as u64).sum::<u64>())
+        .sum()
 }
 
 /// Episode segments of the last rollout, for `sequence_batch`: one per env and episode part.
@@ -769,7 +828,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         ));
     }
     // With rollout workers the learner keeps one env only to read the spec.
-    let envs = make_envs(registry, &mut config, if workers > 0 { 1 } else { n })?;
+    let envs = training_envs(registry, &mut config, if workers > 0 { 1 } else { n })?;
     let (mut venv, spec) = if workers > 0 {
         let mut envs = envs;
         let spec = envs[0].spec();
@@ -805,6 +864,10 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         wm_core::write_atomic(&dir.join("config.toml"), to_save.to_toml()?.as_bytes())?;
     }
     let run = config.run.clone();
+    // Env frames (physics steps): decisions times the env's action repeat, with the world
+    // model's pretraining episodes counted too.
+    let frame_skip = spec.metadata.get("frame_skip").and_then(|f| f.as_u64()).unwrap_or(1);
+    let pretrain_steps = pretrain_steps(&dir);
     let t_len = run.rollout_steps;
     let steps_per_iter = (t_len * n) as u64;
     let iterations = run.total_steps.div_ceil(steps_per_iter);
@@ -818,6 +881,8 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
     // none (ppo-pixels) are fair.
     let mut wall_before = setup_start.elapsed().as_secs_f64();
     let mut log = EpisodeLog::new(n);
+    let mut best_eval: Option<f64> = None;
+    let mut eval_time = 0.0f64;
     // The world model's recurrent state of the local envs (the workers keep their own).
     let mut state = match &mut agent.world_model {
         Some(wm) if workers == 0 => Some(wm.initial_state(n)?),
@@ -841,6 +906,8 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             env_steps = st.env_steps;
             first_iteration = st.iteration + 1;
             wall_before = st.wall_time_s;
+            best_eval = st.best_eval;
+            eval_time = st.eval_time_s;
             log = EpisodeLog::from_states(&st.envs, &spec.action_space)?.0;
             if let Some(s) = &mut state {
                 if s.numel() != st.wm_state.len() {
@@ -981,8 +1048,45 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         let wm_s = wm_start.elapsed().as_secs_f64();
         drop(real);
 
-        // ---- 5. metrics, pictures, checkpoints -------------------------------------------------
-        let wall = wall_before + start.elapsed().as_secs_f64();
+        // ---- 5. evaluation on held-out tracks (its time is not training time) ------------------
+        let mut eval_metrics = Metrics::new();
+        let eval_now =
+            run.eval_every > 0 && ((iteration as usize).is_multiple_of(run.eval_every) || iteration == iterations);
+        if eval_now {
+            let eval_start = Instant::now();
+            let opts = crate::eval::EvalOptions {
+                episodes: run.eval_episodes,
+                seed: run.eval_seed,
+                progress: false,
+                ..Default::default()
+            };
+            bar.set_message(format!("evaluating on {} tracks", run.eval_episodes));
+            let (returns, _) = crate::eval::play(registry, &config, &mut agent, &opts)?;
+            let k = returns.len() as f64;
+            let mean = returns.iter().sum::<f64>() / k;
+            let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / k).sqrt();
+            eval_metrics.insert("eval/return_mean".into(), mean);
+            eval_metrics.insert("eval/return_std".into(), std);
+            eval_metrics.insert(
+                "eval/return_min".into(),
+                returns.iter().copied().fold(f64::INFINITY, f64::min),
+            );
+            if let Some(t) = spec.metadata.get("reward_threshold").and_then(|t| t.as_f64()) {
+                eval_metrics.insert(
+                    "eval/share_at_threshold".into(),
+                    returns.iter().filter(|&&r| r >= t).count() as f64 / k,
+                );
+            }
+            if best_eval.is_none_or(|b| mean > b) {
+                best_eval = Some(mean);
+                save_best(&agent, &dir)?;
+            }
+            eval_time += eval_start.elapsed().as_secs_f64();
+            eval_metrics.insert("time/eval_s".into(), eval_time);
+        }
+
+        // ---- 6. metrics, pictures, checkpoints -------------------------------------------------
+        let wall = wall_before + start.elapsed().as_secs_f64() - eval_time_since(eval_time, &saved);
         let mut line = serde_json::Map::new();
         let mut scalars: Vec<(String, f64)> = Vec::new();
         line.insert("iteration".into(), Json::from(iteration));
@@ -993,6 +1097,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             scalars.push((k, v));
         };
         put("wall_time_s".into(), wall);
+        put("frames".into(), ((env_steps + pretrain_steps) * frame_skip) as f64);
         put(
             "steps_per_sec".into(),
             (t_len * got) as f64 / iter_start.elapsed().as_secs_f64().max(1e-9),
@@ -1016,6 +1121,9 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             put(format!("world_model/{k}"), *v);
         }
         for (k, v) in &worker_metrics {
+            put(k.clone(), *v);
+        }
+        for (k, v) in &eval_metrics {
             put(k.clone(), *v);
         }
         // JSON has no NaN: such values are written as null.
@@ -1055,6 +1163,8 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
                     .and_then(|s| s.as_f32().map(|v| v.to_vec()))
                     .unwrap_or_default(),
                 wall_time_s: wall,
+                best_eval,
+                eval_time_s: eval_time,
             };
             wm_core::write_atomic(&ckpt.join("trainer.json"), serde_json::to_string(&st)?.as_bytes())?;
             commit_checkpoint(&dir, &ckpt)?;

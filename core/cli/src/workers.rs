@@ -272,7 +272,7 @@ pub fn worker_seed(seed: u64, index: u32) -> u64 {
 #[cfg(feature = "zenoh")]
 pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
     use crate::config::{Overrides, RunConfig};
-    use crate::train::{make_agent, make_envs, progress_bar};
+    use crate::train::{make_agent, progress_bar, training_envs};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use std::time::Duration;
@@ -305,7 +305,7 @@ pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
             config.run.num_envs
         )));
     }
-    let envs = make_envs(registry, &mut config, m)?;
+    let envs = training_envs(registry, &mut config, m)?;
     let threads = a.env_threads.unwrap_or(config.run.env_threads);
     let mut venv = VecEnv::with_episode_seeds_from(envs, threads, index as usize * m)?;
     venv.reset(Some(welcome.seed_base))?;

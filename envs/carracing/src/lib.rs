@@ -15,7 +15,9 @@
 //!   in `[0, 1]`, brake in `[0, 1]`. Values outside are clipped and counted in the step's info
 //!   (`"clipped_actions"`); NaN is an [`Error::InvalidValue`]. With `continuous = false`:
 //!   `Discrete(5)`, as Gymnasium: 0 nothing, 1 steer right, 2 steer left, 3 gas 0.2,
-//!   4 brake 0.8.
+//!   4 brake 0.8; or, with `discrete_actions = [[steer, gas, brake], ...]`, `Discrete(k)` over
+//!   those `k` continuous actions (an agent's choice of action set: the car, the track and
+//!   the reward are the same).
 //! - **Reward**: -0.1 per physics step, +1000/N for each of the N tiles the first time a wheel
 //!   touches it; leaving the playfield (`|x|` or `|y|` > 333.3) makes the step's reward -100
 //!   and terminates.
@@ -139,6 +141,10 @@ pub enum Observation {
 pub struct CarRacingConfig {
     /// `Box(3)` continuous actions (default `true`) or `Discrete(5)` (`false`).
     pub continuous: bool,
+    /// With `continuous = false`: the continuous actions `[steer, gas, brake]` that the
+    /// choices of a `Discrete(k)` action mean. Default empty: Gymnasium's five (nothing,
+    /// right 0.6, left 0.6, gas 0.2, brake 0.8).
+    pub discrete_actions: Vec<[f32; 3]>,
     /// `pixels` (default) or `vector`.
     pub observation: Observation,
     /// Side of a pixel observation: 96 (default, Gymnasium's) or 64.
@@ -173,6 +179,7 @@ impl Default for CarRacingConfig {
     fn default() -> Self {
         CarRacingConfig {
             continuous: true,
+            discrete_actions: Vec::new(),
             observation: Observation::Pixels,
             frame_size: 96,
             grayscale: false,
@@ -196,6 +203,20 @@ impl CarRacingConfig {
                 "frame_size",
                 format!("{} is not supported: use 96 or 64", self.frame_size),
             ));
+        }
+        if self.continuous && !self.discrete_actions.is_empty() {
+            return Err(Error::config(
+                "discrete_actions",
+                "is an action set for continuous = false",
+            ));
+        }
+        for (i, [steer, gas, brake]) in self.discrete_actions.iter().enumerate() {
+            if !((-1.0..=1.0).contains(steer) && (0.0..=1.0).contains(gas) && (0.0..=1.0).contains(brake)) {
+                return Err(Error::config(
+                    format!("discrete_actions[{i}]"),
+                    format!("[{steer}, {gas}, {brake}] is outside steer [-1, 1], gas [0, 1], brake [0, 1]"),
+                ));
+            }
         }
         if !(1..=100).contains(&self.frame_skip) {
             return Err(Error::config("frame_skip", "must be within 1..=100"));
@@ -562,6 +583,15 @@ impl CarRacing {
             let a = action
                 .as_i64()
                 .ok_or_else(|| Error::Shape("discrete carracing actions are i64".into()))?;
+            if !self.cfg.discrete_actions.is_empty() {
+                let k = self.cfg.discrete_actions.len();
+                return match a.first() {
+                    Some(&i) if (0..k as i64).contains(&i) => Ok((self.cfg.discrete_actions[i as usize], 0)),
+                    other => Err(Error::InvalidValue(format!(
+                        "action {other:?} is outside Discrete({k})"
+                    ))),
+                };
+            }
             let v = match a.first() {
                 Some(0) => [0.0, 0.0, 0.0],
                 Some(1) => [0.6, 0.0, 0.0],
@@ -579,8 +609,10 @@ impl CarRacing {
     fn action_space(&self) -> Space {
         if self.cfg.continuous {
             Space::box_per_element(&[3], DType::F32, vec![-1.0, 0.0, 0.0], vec![1.0, 1.0, 1.0])
-        } else {
+        } else if self.cfg.discrete_actions.is_empty() {
             Space::discrete(5)
+        } else {
+            Space::discrete(self.cfg.discrete_actions.len() as u64)
         }
     }
 
@@ -614,14 +646,21 @@ impl Env for CarRacing {
         metadata.insert("physics_dt".into(), Json::from(DT as f64));
         metadata.insert("frame_skip".into(), Json::from(self.cfg.frame_skip));
         metadata.insert("reward_threshold".into(), Json::from(900.0));
-        metadata.insert(
-            "action_meaning".into(),
-            Json::from(if self.cfg.continuous {
-                "[steer (-1 left .. +1 right), gas (0..1), brake (0..1)]"
-            } else {
-                "0 nothing, 1 steer right, 2 steer left, 3 gas 0.2, 4 brake 0.8"
-            }),
-        );
+        let meaning = if self.cfg.continuous {
+            "[steer (-1 left .. +1 right), gas (0..1), brake (0..1)]".to_string()
+        } else if self.cfg.discrete_actions.is_empty() {
+            "0 nothing, 1 steer right, 2 steer left, 3 gas 0.2, 4 brake 0.8".to_string()
+        } else {
+            let list: Vec<String> = self
+                .cfg
+                .discrete_actions
+                .iter()
+                .enumerate()
+                .map(|(i, a)| format!("{i} [steer {}, gas {}, brake {}]", a[0], a[1], a[2]))
+                .collect();
+            list.join(", ")
+        };
+        metadata.insert("action_meaning".into(), Json::from(meaning));
         EnvSpec {
             id: "carracing".into(),
             observation_space: self.observation_space(),

@@ -54,6 +54,11 @@ pub struct PpoConfig {
     /// Scale rewards by a running standard deviation of the discounted return (gymnasium's
     /// `NormalizeReward`). Default false.
     pub normalize_rewards: bool,
+    /// `ppo-latent`: standardise every input element by a running mean and standard deviation
+    /// (gymnasium's `NormalizeObservation`), clipped to +-10. The statistics are updated
+    /// after each update from that rollout's inputs, so a rollout is collected and learnt
+    /// from under the same statistics; they are saved in checkpoints. Default false.
+    pub normalize_inputs: bool,
     /// Initial log standard deviation of the Gaussian head. Default 0.
     pub init_log_std: f64,
     /// Widths of the fully connected hidden layers: the actor's and the critic's trunks for
@@ -92,6 +97,7 @@ impl PpoConfig {
             norm_adv: true,
             target_kl: None,
             normalize_rewards: false,
+            normalize_inputs: false,
             init_log_std: 0.0,
             hidden: vec![64],
             activation: Activation::Relu,

@@ -90,6 +90,62 @@ impl RunningStat {
     }
 }
 
+/// Per-element running mean and variance of the policy inputs (`normalize_inputs`).
+#[derive(Clone, Debug, PartialEq)]
+struct InputStat {
+    mean: Vec<f64>,
+    var: Vec<f64>,
+    count: f64,
+    /// Env columns of the rollouts that update it (the first rollout's); batches of another
+    /// width (imagined rollouts) are normalised without changing it.
+    width: usize,
+}
+
+/// How far a normalised input may be from 0.
+const INPUT_CLIP: f32 = 10.0;
+
+impl InputStat {
+    fn new(d: usize) -> Self {
+        InputStat {
+            mean: vec![0.0; d],
+            var: vec![1.0; d],
+            count: 1e-4,
+            width: 0,
+        }
+    }
+
+    /// Adds the rows of `x` (`[B * d]`), Chan et al.'s parallel update per element.
+    fn update(&mut self, x: &[f32]) {
+        let d = self.mean.len();
+        let b = x.len() / d.max(1);
+        if b == 0 {
+            return;
+        }
+        let n = b as f64;
+        let total = self.count + n;
+        for j in 0..d {
+            let m = (0..b).map(|r| x[r * d + j] as f64).sum::<f64>() / n;
+            let v = (0..b).map(|r| (x[r * d + j] as f64 - m).powi(2)).sum::<f64>() / n;
+            let delta = m - self.mean[j];
+            self.mean[j] += delta * n / total;
+            self.var[j] = (self.var[j] * self.count + v * n + delta * delta * self.count * n / total) / total;
+        }
+        self.count = total;
+    }
+
+    /// Standardises rows of `d` values in place.
+    fn apply(&self, x: &mut [f32]) {
+        let d = self.mean.len();
+        let scale: Vec<f32> = self.var.iter().map(|v| (1.0 / (v + 1e-8).sqrt()) as f32).collect();
+        let mean: Vec<f32> = self.mean.iter().map(|&m| m as f32).collect();
+        for row in x.chunks_exact_mut(d) {
+            for j in 0..d {
+                row[j] = ((row[j] - mean[j]) * scale[j]).clamp(-INPUT_CLIP, INPUT_CLIP);
+            }
+        }
+    }
+}
+
 /// The PPO learner behind `ppo-latent` and `ppo-pixels`.
 pub struct Ppo {
     kind: Kind,
@@ -106,6 +162,8 @@ pub struct Ppo {
     return_stat: RunningStat,
     /// Discounted returns per env column, for reward normalisation (empty until the first update).
     running_returns: Vec<f64>,
+    /// Input statistics (`normalize_inputs`, `ppo-latent` only).
+    input_stat: Option<InputStat>,
 }
 
 const FORMAT: &str = "wmrun-ppo-v1";
@@ -155,6 +213,15 @@ impl Ppo {
             n => Some(params.constant("actor.log_std", &[n], cfg.init_log_std as f32)?),
         };
         let adam = Adam::new(&params, cfg.adam_eps);
+        if cfg.normalize_inputs && kind == Kind::Pixels {
+            return Err(Error::config(
+                "normalize_inputs",
+                "is for ppo-latent's vector inputs; ppo-pixels scales frames to [0, 1]",
+            ));
+        }
+        let input_stat = cfg
+            .normalize_inputs
+            .then(|| InputStat::new(input_shape.iter().product()));
         Ok(Ppo {
             kind,
             spec: PolicySpec {
@@ -175,6 +242,7 @@ impl Ppo {
                 count: 1e-4,
             },
             running_returns: Vec::new(),
+            input_stat,
             cfg,
         })
     }
@@ -200,7 +268,13 @@ impl Ppo {
 
     /// Rows `rows` of a `[B, ...]` input batch as the network's input tensor.
     fn input_tensor(&self, data: &TensorView<'_>, rows: &[usize]) -> Result<CTensor> {
-        let x = flat_inputs(data, rows)?;
+        let mut x = flat_inputs(data, rows)?;
+        if let Some(stat) = &self.input_stat {
+            let (b, d) = x.dims2().map_err(ce)?;
+            let mut v = x.flatten_all().map_err(ce)?.to_vec1::<f32>().map_err(ce)?;
+            stat.apply(&mut v);
+            x = CTensor::from_vec(v, (b, d), &Device::Cpu).map_err(ce)?;
+        }
         match self.net {
             Net::Mlp { .. } => Ok(x),
             Net::Cnn { .. } => {
@@ -544,6 +618,19 @@ impl Policy for Ppo {
             }
         }
         self.updates += 1;
+        // The next rollout is collected (and learnt from) under statistics that include this one.
+        if let Some(stat) = &mut self.input_stat {
+            if stat.width == 0 {
+                stat.width = n;
+            }
+            if stat.width == n {
+                stat.update(
+                    inputs.as_f32().ok_or_else(|| {
+                        Error::Shape("normalize_inputs needs f32 inputs (vectors or features)".into())
+                    })?,
+                );
+            }
+        }
 
         let mut m = Metrics::new();
         m.insert("loss/policy".into(), mean(&pg_l));
@@ -622,6 +709,13 @@ impl Policy for Ppo {
             "state.running_returns".into(),
             CTensor::from_vec(rr, len, dev).map_err(ce)?,
         );
+        if let Some(st) = &self.input_stat {
+            let mut v = vec![st.count, st.width as f64];
+            v.extend(&st.mean);
+            v.extend(&st.var);
+            let len = v.len();
+            map.insert("state.input_stat".into(), CTensor::from_vec(v, len, dev).map_err(ce)?);
+        }
         let bytes = safetensors::serialize(&map, None)
             .map_err(|e| Error::Io(format!("cannot encode the checkpoint {}: {e}", path.display())))?;
         wm_core::write_atomic(path, &bytes)
@@ -691,6 +785,36 @@ impl Policy for Ppo {
                 path.display()
             )));
         }
+        let input_stat = match &self.input_stat {
+            None => None,
+            Some(cur) => {
+                let d = cur.mean.len();
+                let v = get("state.input_stat")
+                    .map_err(|_| {
+                        Error::Shape(format!(
+                            "{} has no input statistics, and this policy has normalize_inputs = true: \
+                             it was saved with normalize_inputs = false",
+                            path.display()
+                        ))
+                    })?
+                    .to_vec1::<f64>()
+                    .map_err(ce)?;
+                if v.len() != 2 + 2 * d || v.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::Shape(format!(
+                        "{}: `state.input_stat` has {} values, expected {} finite ones",
+                        path.display(),
+                        v.len(),
+                        2 + 2 * d
+                    )));
+                }
+                Some(InputStat {
+                    count: v[0],
+                    width: v[1] as usize,
+                    mean: v[2..2 + d].to_vec(),
+                    var: v[2 + d..].to_vec(),
+                })
+            }
+        };
         // Everything is read and checked: now change the policy.
         for ((_, var), t) in self.params.vars.iter().zip(new_params) {
             var.set(&t).map_err(ce)?;
@@ -711,6 +835,7 @@ impl Policy for Ppo {
             count: stat[2],
         };
         self.running_returns = rr;
+        self.input_stat = input_stat;
         Ok(())
     }
 }

@@ -444,3 +444,100 @@ fn conformance() {
         assert!(report.passed(), "{report}");
     }
 }
+
+/// The running input statistics: Chan's update of two batches equals the statistics of the
+/// two together, and `apply` standardises and clips.
+#[test]
+fn input_statistics_merge_and_standardise() {
+    let a: Vec<f32> = vec![1.0, 10.0, 3.0, 30.0, 5.0, 20.0];
+    let b: Vec<f32> = vec![7.0, 40.0, 9.0, 0.0];
+    let mut st = InputStat::new(2);
+    st.count = 0.0;
+    st.update(&a);
+    st.update(&b);
+    let all: Vec<f32> = a.iter().chain(&b).copied().collect();
+    for j in 0..2 {
+        let col: Vec<f64> = all.iter().skip(j).step_by(2).map(|&x| x as f64).collect();
+        let m = col.iter().sum::<f64>() / col.len() as f64;
+        let v = col.iter().map(|x| (x - m).powi(2)).sum::<f64>() / col.len() as f64;
+        assert!((st.mean[j] - m).abs() < 1e-9 && (st.var[j] - v).abs() < 1e-9, "{st:?}");
+    }
+    let mut x = vec![st.mean[0] as f32, 1e9];
+    st.apply(&mut x);
+    assert!(x[0].abs() < 1e-6 && x[1] == INPUT_CLIP, "{x:?}");
+}
+
+/// With `normalize_inputs`, a rollout is learnt from under the statistics it was collected
+/// with (the first ratio is 1: the update's first KL is tiny), the statistics move after
+/// the update, and a checkpoint carries them so a loaded policy acts the same.
+#[test]
+fn normalised_inputs_are_frozen_within_an_update_and_saved() {
+    let cfg = PpoConfig {
+        normalize_inputs: true,
+        update_epochs: 1,
+        num_minibatches: 1,
+        learning_rate: 1e-12,
+        ..PpoConfig::latent()
+    };
+    let mk = || Ppo::new(Kind::Latent, cfg.clone(), &ctx(vector(1), Space::discrete(2))).unwrap();
+    let mut p = mk();
+    let (t, n) = (8, 4);
+    let inputs: Vec<f32> = (0..t * n).map(|i| 100.0 + i as f32).collect();
+    let x = Tensor::from_f32(&[t * n, 1], inputs.clone()).unwrap();
+    let out = p.act(x.view(), ActMode::Stochastic { seed: 1 }).unwrap();
+    let actions = Tensor::from_i64(&[t, n], out.actions.as_i64().unwrap().to_vec()).unwrap();
+    let batch = one_step_batch(t, n, inputs, actions, out.log_probs, out.values, vec![1.0; t * n]);
+    let m = p.learn(&batch).unwrap();
+    assert!(m["approx_kl"] < 1e-9, "first ratio is not 1: kl {}", m["approx_kl"]);
+    let st = p.input_stat.clone().unwrap();
+    assert!((st.mean[0] - 115.5).abs() < 0.01, "{st:?}");
+    // Imagined batches (another width) do not move the statistics.
+    let m8: Vec<f32> = vec![0.0; 8];
+    let acts = Tensor::from_i64(&[1, 8], vec![0; 8]).unwrap();
+    let b8 = one_step_batch(1, 8, m8, acts, vec![-0.7; 8], vec![0.0; 8], vec![0.0; 8]);
+    let b8 = b8.with(rollout::NEXT_INPUTS, Tensor::from_f32(&[8, 1], vec![1.0; 8]).unwrap());
+    p.learn(&b8).unwrap();
+    assert_eq!(p.input_stat.as_ref().unwrap(), &st);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("p.ckpt");
+    p.save(&path).unwrap();
+    let mut q = mk();
+    q.load(&path).unwrap();
+    assert_eq!(q.input_stat.as_ref().unwrap(), &st);
+    let probe = Tensor::from_f32(&[2, 1], vec![110.0, 120.0]).unwrap();
+    let (a, b) = (
+        p.act(probe.view(), ActMode::Deterministic).unwrap(),
+        q.act(probe.view(), ActMode::Deterministic).unwrap(),
+    );
+    assert_eq!(a.values, b.values);
+    // A checkpoint saved without statistics is refused by a policy that needs them.
+    let plain = Ppo::new(Kind::Latent, PpoConfig::latent(), &ctx(vector(1), Space::discrete(2))).unwrap();
+    plain.save(&path).unwrap();
+    let e = q.load(&path).unwrap_err();
+    assert!(e.to_string().contains("normalize_inputs"), "{e}");
+}
+
+/// Unclipped value loss lets the critic move all the way to returns of hundreds in one
+/// step's loss (the clipped one sees only 0.1 of it).
+#[test]
+fn unclipped_value_loss_sees_the_whole_error() {
+    let cfg = PpoConfig {
+        clip_vloss: false,
+        ..PpoConfig::latent()
+    };
+    let z = t1(vec![0.0, 0.0]);
+    let v = t1(vec![0.0, 0.0]);
+    let ret = t1(vec![300.0, -100.0]);
+    let (_, vl, _) = losses(&cfg, &z, &z, &z, &v, &z, &ret).unwrap();
+    assert!((s(&vl) - 0.5 * (90000.0 + 10000.0) / 2.0).abs() < 1e-2, "{}", s(&vl));
+    // Its gradient with respect to v is (v - R) / B, whole: clipping would make it 0 once v
+    // leaves old_v +- clip.
+    let clipped = PpoConfig {
+        clip_vloss: true,
+        ..PpoConfig::latent()
+    };
+    let far = t1(vec![5.0, 5.0]);
+    let (_, c1, _) = losses(&clipped, &z, &z, &z, &far, &z, &ret).unwrap();
+    let (_, u1, _) = losses(&cfg, &z, &z, &z, &far, &z, &ret).unwrap();
+    assert!(s(&c1) > s(&u1), "clipping keeps the loss of the clipped value");
+}

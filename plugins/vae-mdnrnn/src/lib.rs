@@ -18,10 +18,15 @@
 //! one-hot for discrete actions). `predict(state, z_t, a_t)` runs the LSTM on `[z_t, a_t]`
 //! and stores `a_t` as `a_prev`.
 //!
-//! **Features for the policy**: `[z_t, ẑ_{t+1}]` (`2 * latent_dim` values), where `ẑ_{t+1}`
-//! is the **mixture mean** `Σ_k π_k μ_k` of the prediction made from the state at `t` and the
+//! **Features for the policy** (`features`): the LSTM is stepped from the state at `t` on the
 //! input `[z_t, a_prev]`, i.e. conditioned on the previous action (the policy has not chosen
-//! `a_t` yet). At the start of an episode `a_prev` is zero.
+//! `a_t` yet; at the start of an episode `a_prev` is zero), giving the hidden state `h'_t`,
+//! which has seen every frame of the episode up to `z_t`. From it:
+//! - `"z_zhat"` (the paper's): `[z_t, ẑ_{t+1}]` (`2 * latent_dim` values), `ẑ_{t+1}` the
+//!   **mixture mean** `Σ_k π_k μ_k` of the prediction from `h'_t`;
+//! - `"z_h"` (World Models' controller input): `[z_t, h'_t]` (`latent_dim + hidden`), the
+//!   memory that carries the car's motion, which one frame's `z` cannot;
+//! - `"z_h_zhat"`: `[z_t, h'_t, ẑ_{t+1}]`.
 //!
 //! Every parameter is drawn from a generator seeded by the run's seed, so the same seed
 //! gives the same model; checkpoints are safetensors files holding the weights and both
@@ -70,6 +75,32 @@ pub struct Config {
     /// kernels) or `"candle"` (plain candle ops). Same parameters and checkpoints either way.
     /// Default `"fast"`.
     pub kernels: Backend,
+    /// What the policy sees (module docs): `"z_zhat"` (the paper's `[z, ẑ]`), `"z_h"`
+    /// (`[z, h]`) or `"z_h_zhat"`. Default `"z_zhat"`.
+    pub features: Features,
+}
+
+/// The policy features a [`VaeMdnRnn`] gives (module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Features {
+    /// `[z_t, ẑ_{t+1}]`, the paper's.
+    ZZhat,
+    /// `[z_t, h_t]`, World Models'.
+    ZH,
+    /// `[z_t, h_t, ẑ_{t+1}]`.
+    ZHZhat,
+}
+
+impl Features {
+    /// The number of feature values for a latent of `latent` and an LSTM of `hidden` units.
+    pub fn dim(self, latent: usize, hidden: usize) -> usize {
+        match self {
+            Features::ZZhat => 2 * latent,
+            Features::ZH => latent + hidden,
+            Features::ZHZhat => 2 * latent + hidden,
+        }
+    }
 }
 
 impl Default for Config {
@@ -84,6 +115,7 @@ impl Default for Config {
             vae_batch: 32,
             grad_clip: 1.0,
             kernels: Backend::Fast,
+            features: Features::ZZhat,
         }
     }
 }
@@ -396,7 +428,7 @@ impl WorldModel for VaeMdnRnn {
             latent_dim: self.cfg.latent_dim,
             state_dim: 2 * self.cfg.hidden + self.action_width,
             num_mixtures: self.cfg.mixtures,
-            feature_dim: 2 * self.cfg.latent_dim,
+            feature_dim: self.cfg.features.dim(self.cfg.latent_dim, self.cfg.hidden),
         }
     }
 
@@ -456,10 +488,17 @@ impl WorldModel for VaeMdnRnn {
         let zc = self.latents(z)?;
         let x = CTensor::cat(&[&zc, &a_prev], 1).map_err(ce)?;
         let (h2, _) = self.lstm.step(&x, &h, &c)?;
-        let out = self.head.forward(&h2)?;
-        let pi = out.log_pi.exp().map_err(ce)?.unsqueeze(2).map_err(ce)?;
-        let zhat = out.mu.broadcast_mul(&pi).map_err(ce)?.sum(1).map_err(ce)?;
-        to_core(&CTensor::cat(&[&zc, &zhat], 1).map_err(ce)?)
+        let zhat = || -> Result<CTensor> {
+            let out = self.head.forward(&h2)?;
+            let pi = out.log_pi.exp().map_err(ce)?.unsqueeze(2).map_err(ce)?;
+            out.mu.broadcast_mul(&pi).map_err(ce)?.sum(1).map_err(ce)
+        };
+        let f = match self.cfg.features {
+            Features::ZZhat => CTensor::cat(&[&zc, &zhat()?], 1),
+            Features::ZH => CTensor::cat(&[&zc, &h2], 1),
+            Features::ZHZhat => CTensor::cat(&[&zc, &h2, &zhat()?], 1),
+        };
+        to_core(&f.map_err(ce)?)
     }
 
     fn train(&mut self, batch: &TensorDict) -> Result<Metrics> {

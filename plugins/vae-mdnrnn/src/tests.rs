@@ -473,3 +473,49 @@ fn frames_convert_exactly_as_candle_ops_do() {
     let want = (t.to_dtype(CDType::F32).unwrap() / 255.0).unwrap();
     assert_eq!(bits(&got), bits(&want));
 }
+
+/// Every `features` choice: its width, `[z, ...]` first, the `h` part is the hidden state
+/// `predict` reaches on `[z_t, a_prev]` (the memory the policy sees), the `ẑ` part is the
+/// paper's; and the choice changes no parameter, so one checkpoint serves all three.
+#[test]
+fn feature_choices_share_the_model_and_agree() {
+    let space = Space::uniform_box(&[2], DType::F32, -1.0, 1.0);
+    let mk = |f: Features| VaeMdnRnn::new(Config { features: f, ..small() }, &ctx(space.clone())).unwrap();
+    let (mut a, mut b, mut c) = (mk(Features::ZZhat), mk(Features::ZH), mk(Features::ZHZhat));
+    let (l, h) = (8, 32);
+    assert_eq!(a.spec().feature_dim, 2 * l);
+    assert_eq!(b.spec().feature_dim, l + h);
+    assert_eq!(c.spec().feature_dim, 2 * l + h);
+    let frames = Tensor::from_u8(&[2, 64, 64, 3], disc_frames(2, 0)).unwrap();
+    let z = a.encode(frames.view()).unwrap();
+    // A state one step into an episode, with a previous action.
+    let s0 = a.initial_state(2).unwrap();
+    let act = Tensor::from_f32(&[2, 2], vec![0.5, -0.25, 1.0, 0.0]).unwrap();
+    let s1 = a.predict(s0.view(), z.view(), act.view()).unwrap().state;
+    let fa = a.features(z.view(), s1.view()).unwrap();
+    let fb = b.features(z.view(), s1.view()).unwrap();
+    let fc = c.features(z.view(), s1.view()).unwrap();
+    let expect_h = a.predict(s1.view(), z.view(), act.view()).unwrap().state;
+    let (fa, fb, fc, zv, sh) = (
+        fa.as_f32().unwrap(),
+        fb.as_f32().unwrap(),
+        fc.as_f32().unwrap(),
+        z.as_f32().unwrap(),
+        expect_h.as_f32().unwrap(),
+    );
+    let width = 2 * h + 2;
+    for r in 0..2 {
+        let (ra, rb, rc) = (
+            &fa[r * 2 * l..][..2 * l],
+            &fb[r * (l + h)..][..l + h],
+            &fc[r * (2 * l + h)..][..2 * l + h],
+        );
+        assert_eq!(&ra[..l], &zv[r * l..][..l]);
+        assert_eq!(&rb[..l], &zv[r * l..][..l]);
+        assert_eq!(&rc[..l + h], rb);
+        assert_eq!(&rc[l + h..], &ra[l..]);
+        for k in 0..h {
+            assert!((rb[l + k] - sh[r * width + k]).abs() < 1e-5, "h[{k}]");
+        }
+    }
+}
