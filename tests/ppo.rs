@@ -88,6 +88,94 @@ fn ppo_latent_learns_reach() {
     assert!(mean >= 1.5, "eval mean {mean}: {out}");
 }
 
+/// The carracing recipe (action repeat 4, discrete actions, unclipped value loss, reward
+/// and input normalisation, the early end of stalled training episodes) on carracing's cheap
+/// vector observations: 40,960 decisions (164k frames) must drive a good part of the track
+/// on 10 held-out tracks. Random driving scores about -50 and cannot pass 300; this
+/// configuration measured 666 (release build, 2026-12-18).
+#[test]
+fn ppo_latent_learns_to_drive_carracing_from_vector_observations() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = args(
+        &[
+            "--env",
+            "carracing",
+            "--policy",
+            "ppo-latent",
+            "--world-model",
+            "none",
+            "--set",
+            "env.observation=\"vector\"",
+            "--set",
+            "run.total_steps=40960",
+            "--set",
+            "run.eval_every=0",
+            "--set",
+            "run.progress=false",
+        ],
+        dir.path(),
+        "car",
+    );
+    run_ok(&a);
+    let run = dir.path().join("car");
+    let out = run_ok(&["eval", run.to_str().unwrap(), "--episodes", "10"]);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    let mean = report["mean"].as_f64().unwrap();
+    assert!(
+        mean >= 300.0,
+        "eval mean {mean} on 10 held-out tracks, expected at least 300: {out}"
+    );
+    // Evaluation ran the unmodified env: 1000-frame episodes (250 decisions) unless a lap ended.
+    assert_eq!(report["deterministic"], true);
+    assert!(report["training_seeds_checked"].as_u64().unwrap() > 8, "{report}");
+}
+
+/// `run.stall_steps` ends training episodes only: with a limit of one step, every training
+/// episode on reach ends at its first step without progress, while evaluation plays the
+/// unmodified env to its own ends.
+#[test]
+fn stalled_episodes_end_in_training_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = args(
+        &[
+            "--env",
+            "reach",
+            "--policy",
+            "random",
+            "--set",
+            "run.total_steps=2000",
+            "--set",
+            "run.stall_steps=1",
+            "--set",
+            "run.progress=false",
+        ],
+        dir.path(),
+        "s",
+    );
+    run_ok(&a);
+    let run = dir.path().join("s");
+    let train_len = metrics(&run).last().unwrap()["length_mean"].as_f64().unwrap();
+    run_ok(&["eval", run.to_str().unwrap(), "--episodes", "10"]);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    let lengths: Vec<u64> = report["lengths"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l.as_u64().unwrap())
+        .collect();
+    let eval_len = lengths.iter().sum::<u64>() as f64 / lengths.len() as f64;
+    assert!(
+        train_len < 4.0,
+        "training episodes were not cut: mean length {train_len}"
+    );
+    assert!(
+        eval_len > 3.0 * train_len,
+        "evaluation episodes (mean length {eval_len}) were cut like training ones ({train_len})"
+    );
+}
+
 /// ppo-pixels (a small CNN) on reach's 16x16 pixel observations.
 #[test]
 fn ppo_pixels_learns_reach_from_pixels() {

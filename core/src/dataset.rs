@@ -87,8 +87,25 @@ fn with_lead(n: usize, space: &Space) -> Vec<usize> {
     std::iter::once(n).chain(space.shape()).collect()
 }
 
+/// Writes `episodes` as a new chunk file of `dir`, named one past the highest there, never
+/// replacing a chunk (two writers that pick the same name: the second takes the next one).
+/// Returns its path.
+pub fn write_new_chunk(dir: &Path, header: &ChunkHeader, episodes: &[Episode]) -> Result<PathBuf> {
+    let bytes = chunk_bytes(header, episodes)?;
+    loop {
+        let path = next_chunk_path(dir)?;
+        if crate::write_new(&path, &bytes)? {
+            return Ok(path);
+        }
+    }
+}
+
 /// Writes `episodes` as one chunk file at `path`, atomically.
 pub fn write_chunk(path: &Path, header: &ChunkHeader, episodes: &[Episode]) -> Result<()> {
+    crate::write_atomic(path, &chunk_bytes(header, episodes)?)
+}
+
+fn chunk_bytes(header: &ChunkHeader, episodes: &[Episode]) -> Result<Vec<u8>> {
     let mut h = header.clone();
     h.episode_lengths = episodes.iter().map(|e| e.len()).collect();
     let json = serde_json::to_vec(&h)?;
@@ -113,7 +130,7 @@ pub fn write_chunk(path: &Path, header: &ChunkHeader, episodes: &[Episode]) -> R
         out.extend(e.rewards.iter().flat_map(|r| r.to_le_bytes()));
         out.extend_from_slice(&e.terminated);
     }
-    crate::write_atomic(path, &out)
+    Ok(out)
 }
 
 /// Reads a chunk file, checking its size against its header.

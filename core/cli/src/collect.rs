@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
-use wm_core::dataset::{ChunkHeader, Episode, next_chunk_path, write_chunk};
+use wm_core::dataset::{ChunkHeader, Episode, write_new_chunk};
 use wm_core::plugin::Json;
 use wm_core::{ActMode, Error, PluginKind, PolicyContext, Result, Tensor, VecEnv};
 
@@ -83,9 +83,7 @@ fn flush(dir: &Path, header: &ChunkHeader, pending: &mut Vec<Episode>, written: 
     if pending.is_empty() {
         return Ok(());
     }
-    let path = next_chunk_path(dir)?;
-    write_chunk(&path, header, pending)?;
-    written.push(path);
+    written.push(write_new_chunk(dir, header, pending)?);
     pending.clear();
     Ok(())
 }

@@ -431,3 +431,64 @@ pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
     }
     wm_core::write_atomic(path, &bytes)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(sets: &[&str]) -> RunConfig {
+        let o = Overrides {
+            env: Some("reach".into()),
+            policy: Some("ppo-latent".into()),
+            sets: sets.iter().map(|s| s.to_string()).collect(),
+            ..Default::default()
+        };
+        RunConfig::from_toml_str("", &o).unwrap()
+    }
+
+    /// Episode i is seeded `seed + i` whatever the number of envs and threads: the same
+    /// returns, in seed order, from 1 env and from 3 envs on 2 threads; another seed range
+    /// gives other episodes.
+    #[test]
+    fn episodes_follow_their_seeds_not_the_vector() {
+        let registry = Registry::builtin();
+        let mut cfg = config(&[]);
+        let spec = make_envs(&registry, &mut cfg, 1).unwrap()[0].spec();
+        let mut agent = make_agent(&registry, &mut cfg, &spec).unwrap();
+        let run = |agent: &mut Agent, n: usize, threads: usize, seed: u64| {
+            let opts = EvalOptions {
+                episodes: 7,
+                seed,
+                num_envs: n,
+                threads,
+                progress: false,
+                ..Default::default()
+            };
+            play(&registry, &cfg, agent, &opts).unwrap()
+        };
+        let one = run(&mut agent, 1, 1, 500);
+        let three = run(&mut agent, 3, 2, 500);
+        assert_eq!(one, three);
+        assert_eq!(one.0.len(), 7);
+        let other = run(&mut agent, 3, 2, 900);
+        assert_ne!(one.0, other.0);
+    }
+
+    /// A range that holds a training episode's seed is refused, naming the seed.
+    #[test]
+    fn training_seeds_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = config(&["run.seed=3", "run.num_envs=2"]);
+        let ckpt = dir.path().join("iter-1");
+        std::fs::create_dir_all(&ckpt).unwrap();
+        std::fs::write(
+            ckpt.join("trainer.json"),
+            r#"{"envs": [{"episode": 4}, {"episode": 0}], "env_steps": 10}"#,
+        )
+        .unwrap();
+        let seeds = training_seeds(&cfg, &ckpt);
+        assert_eq!(seeds.len(), 6);
+        assert!(seeds.contains(&episode_seed(3, 0, 4)) && seeds.contains(&episode_seed(3, 1, 0)));
+        assert!(!seeds.contains(&episode_seed(3, 1, 1)));
+    }
+}

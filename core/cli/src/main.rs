@@ -160,6 +160,9 @@ struct TrainArgs {
     /// The run seed (the same as `--set run.seed=N`).
     #[arg(long)]
     seed: Option<u64>,
+    /// Replace the run already in the run directory (without it, such a run is refused).
+    #[arg(long)]
+    overwrite: bool,
     /// Continue the run in this directory from its last checkpoint (its config.toml is used;
     /// `--set run.total_steps=N` trains it further).
     #[arg(long, value_name = "RUN_DIR")]
@@ -256,6 +259,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         || t.config.is_some()
         || t.preset.is_some()
         || t.seed.is_some()
+        || t.overwrite
         || !t.sets.is_empty();
     if cli.command.is_some() && has_train_args {
         return Err(Error::other(
@@ -471,10 +475,10 @@ impl TrainArgs {
 }
 
 fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
-    if a.resume.is_some() && (a.preset.is_some() || a.seed.is_some()) {
+    if a.resume.is_some() && (a.preset.is_some() || a.seed.is_some() || a.overwrite) {
         return Err(wm_core::Error::config(
             "--resume",
-            "a resumed run keeps its preset and seed",
+            "a resumed run keeps its preset and seed (and --overwrite is for a fresh run)",
         ));
     }
     let overrides = a.overrides();
@@ -512,7 +516,11 @@ fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
         }
         None => {
             let config = RunConfig::load(a.config.as_deref(), &overrides)?;
-            wmrun::train::train(registry, config)?
+            if a.overwrite {
+                wmrun::train::train_overwrite(registry, config)?
+            } else {
+                wmrun::train::train(registry, config)?
+            }
         }
     };
     let ret = s

@@ -350,6 +350,48 @@ struct TrainerState {
 
 const TRAINER_FORMAT: &str = "wmrun-trainer-v1";
 
+impl TrainerState {
+    /// Refuses state that JSON cannot hold: serde_json writes NaN and infinity as `null`,
+    /// which would make the checkpoint unreadable later. Names the value.
+    fn check_finite(&self) -> Result<()> {
+        let bad = |what: String, v: f64| {
+            Error::InvalidValue(format!(
+                "the training state holds {v} in {what}: the checkpoint was not written (the last complete one stays)"
+            ))
+        };
+        if let Some((i, (r, _))) = self
+            .returns
+            .window
+            .iter()
+            .enumerate()
+            .find(|(_, (r, _))| !r.is_finite())
+        {
+            return Err(bad(format!("the return of recent episode {i}"), *r));
+        }
+        if let Some((at, r)) = self.history.iter().find(|(_, r)| !r.is_finite()) {
+            return Err(bad(
+                format!("the return of the episode that ended at env step {at}"),
+                *r,
+            ));
+        }
+        if let Some((i, v)) = self.wm_state.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(bad(
+                format!("element {i} of the world model's recurrent state"),
+                *v as f64,
+            ));
+        }
+        for (what, v) in [("wall_time_s", self.wall_time_s), ("eval_time_s", self.eval_time_s)] {
+            if !v.is_finite() {
+                return Err(bad(what.into(), v));
+            }
+        }
+        if let Some(b) = self.best_eval.filter(|b| !b.is_finite()) {
+            return Err(bad("best_eval".into(), b));
+        }
+        Ok(())
+    }
+}
+
 /// Tracks each env's current episode for checkpoints.
 pub(crate) struct EpisodeLog {
     episode: Vec<u64>,
@@ -445,42 +487,87 @@ pub(crate) fn progress_bar(len: u64, progress: bool, template: &str) -> Progress
 }
 
 /// Phase 0: Brownian rollouts, then the world model trained on them; returns the checkpoint.
+///
+/// Each step leaves a marker once it is complete: `pretrain/data/complete.json` after the
+/// rollouts (with the env config they came from), `pretrain/pretrain.json` after the world
+/// model's training. A run stopped in between continues where it stopped: a dataset
+/// without its marker is recorded again from the start, a world model without its marker
+/// resumes its training (`train_wm_state.json`).
 fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> Result<PathBuf> {
     let run = &config.run;
     let wm = config.world_model.as_ref().expect("called with a world model");
     let out = dir.join("pretrain");
     let ckpt = out.join("world_model.ckpt");
-    if ckpt.exists() {
+    let source = serde_json::json!({
+        "env": config.env.name,
+        "env_config": config.env.config,
+        "episodes": run.pretrain_episodes,
+        "seed": run.seed,
+    });
+    let done = out.join("pretrain.json");
+    if done.exists() && ckpt.exists() {
         return Ok(ckpt);
     }
     let data = out.join("data");
-    if wm_core::dataset::chunk_paths(&data)
-        .map(|c| c.is_empty())
-        .unwrap_or(true)
-    {
-        eprintln!(
-            "pretraining: recording {} Brownian episodes into {}",
-            run.pretrain_episodes,
-            data.display()
-        );
-        crate::collect::collect(
-            registry,
-            &crate::collect::CollectOptions {
-                env: config.env.name.clone(),
-                env_config: config.env.config.clone(),
-                policy: "brownian".into(),
-                policy_config: Json::Null,
-                episodes: run.pretrain_episodes,
-                num_envs: run.num_envs.min(run.pretrain_episodes),
-                threads: run.env_threads,
-                seed: run.seed ^ 0x7072_6574,
-                chunk_episodes: 8,
-                out: data.clone(),
-                progress: run.progress,
-            },
-        )?;
+    let data_done = data.join("complete.json");
+    match std::fs::read(&data_done) {
+        Ok(bytes) => {
+            let had: Json = serde_json::from_slice(&bytes).map_err(|e| {
+                Error::Io(format!(
+                    "{} is corrupt ({e}): delete {} to record it again",
+                    data_done.display(),
+                    data.display()
+                ))
+            })?;
+            if had != source {
+                return Err(Error::other(format!(
+                    "{} was recorded for another env config or pretraining ({}), not this run's ({}): \
+                     delete {} to record it again",
+                    data.display(),
+                    had,
+                    source,
+                    data.display()
+                )));
+            }
+        }
+        Err(_) => {
+            // Nothing, or an interrupted recording: start it again from the beginning.
+            if data.exists() {
+                std::fs::remove_dir_all(&data)
+                    .map_err(|e| Error::Io(format!("cannot clear the unfinished {}: {e}", data.display())))?;
+            }
+            eprintln!(
+                "pretraining: recording {} Brownian episodes into {}",
+                run.pretrain_episodes,
+                data.display()
+            );
+            crate::collect::collect(
+                registry,
+                &crate::collect::CollectOptions {
+                    env: config.env.name.clone(),
+                    env_config: config.env.config.clone(),
+                    policy: "brownian".into(),
+                    policy_config: Json::Null,
+                    episodes: run.pretrain_episodes,
+                    num_envs: run.num_envs.min(run.pretrain_episodes),
+                    threads: run.env_threads,
+                    seed: run.seed ^ 0x7072_6574,
+                    chunk_episodes: 8,
+                    out: data.clone(),
+                    progress: run.progress,
+                },
+            )?;
+            wm_core::write_atomic(&data_done, serde_json::to_string_pretty(&source)?.as_bytes())?;
+        }
     }
     eprintln!("pretraining: training `{}` on them into {}", wm.name, out.display());
+    let resume = out.join("train_wm_state.json").exists() && ckpt.exists();
+    if !resume {
+        // What an attempt killed before its first epoch left behind.
+        for f in ["world_model.ckpt", "train_wm_state.json", "train_wm.jsonl"] {
+            let _ = std::fs::remove_file(out.join(f));
+        }
+    }
     crate::train_wm::train_wm(
         registry,
         &crate::train_wm::TrainWmOptions {
@@ -495,10 +582,11 @@ fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> Result<PathB
             rnn_epochs: run.pretrain_rnn_epochs,
             patience: 3,
             // A pretraining interrupted earlier continues where it stopped.
-            resume: out.join("train_wm_state.json").exists(),
+            resume,
             progress: run.progress,
         },
     )?;
+    wm_core::write_atomic(&done, serde_json::to_string_pretty(&source)?.as_bytes())?;
     Ok(ckpt)
 }
 
@@ -694,9 +782,37 @@ pub(crate) fn copy_row(dst: &mut Tensor, i: usize, src: &Tensor) -> Result<()> {
     dst.view_mut().row_mut(i)?.copy_from(src.view().row(0)?)
 }
 
-/// Trains as `config` says, writing everything into the run directory.
+/// Trains as `config` says, writing everything into a new run directory. A run directory
+/// that already holds a run is refused (nothing of it is touched): continue it with
+/// [`resume`], or use [`train_overwrite`].
 pub fn train(registry: &Registry, config: RunConfig) -> Result<TrainSummary> {
+    let dir = Path::new(&config.run.out_dir).join(config.run_name());
+    if holds_a_run(&dir) {
+        return Err(Error::other(format!(
+            "{} already holds a run: continue it with `wmrun train --resume {}` (add \
+             `--set run.total_steps=N` to train it further), start another with `--set run.name=NEW` \
+             (or `--seed N`), or replace it with `--overwrite`",
+            dir.display(),
+            dir.display()
+        )));
+    }
     train_with(registry, config, None)
+}
+
+/// [`train`], first deleting whatever run is in the run directory.
+pub fn train_overwrite(registry: &Registry, config: RunConfig) -> Result<TrainSummary> {
+    let dir = Path::new(&config.run.out_dir).join(config.run_name());
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|e| Error::Io(format!("cannot remove {}: {e}", dir.display())))?;
+    }
+    train_with(registry, config, None)
+}
+
+/// True when `dir` holds anything a run writes.
+fn holds_a_run(dir: &Path) -> bool {
+    ["config.toml", "metrics.jsonl", "checkpoints", "pretrain"]
+        .iter()
+        .any(|f| dir.join(f).exists())
 }
 
 /// Continues the run in `dir` from its last checkpoint. `overrides` of `run.total_steps` or
@@ -724,6 +840,16 @@ pub fn resume(
     // The run directory stays where it is, even if it was moved since.
     config.run.out_dir = dir.parent().unwrap_or(Path::new(".")).display().to_string();
     config.run.name = Some(dir.file_name().unwrap_or_default().to_string_lossy().into_owned());
+    // A run stopped before its first checkpoint (during pretraining, say) starts its
+    // training again; pretraining continues where it stopped.
+    if !dir.join("checkpoints").join("latest").exists() {
+        eprintln!(
+            "{} has no checkpoint yet: training starts from the beginning (pretraining continues where it stopped)",
+            dir.display()
+        );
+        let _ = std::fs::remove_file(dir.join("metrics.jsonl"));
+        return train_with(registry, config, None);
+    }
     let ckpt = latest_checkpoint(dir)?;
     train_with(registry, config, Some(ckpt))
 }
@@ -1149,7 +1275,6 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             || iteration == iterations
         {
             let ckpt = dir.join("checkpoints").join(format!("iter-{iteration:08}"));
-            agent.save(&ckpt)?;
             let st = TrainerState {
                 format: TRAINER_FORMAT.into(),
                 iteration,
@@ -1166,6 +1291,8 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
                 best_eval,
                 eval_time_s: eval_time,
             };
+            st.check_finite()?;
+            agent.save(&ckpt)?;
             wm_core::write_atomic(&ckpt.join("trainer.json"), serde_json::to_string(&st)?.as_bytes())?;
             commit_checkpoint(&dir, &ckpt)?;
         }

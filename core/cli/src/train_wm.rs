@@ -119,6 +119,19 @@ fn mean_metrics(all: &[Metrics]) -> Metrics {
 
 /// Trains as `opts` says.
 pub fn train_wm(registry: &Registry, opts: &TrainWmOptions) -> Result<TrainWmSummary> {
+    if !opts.resume
+        && let Some(f) = ["world_model.ckpt", "train_wm_state.json", "train_wm.jsonl"]
+            .iter()
+            .map(|f| opts.out.join(f))
+            .find(|p| p.exists())
+    {
+        return Err(Error::other(format!(
+            "{} already holds a trained world model ({} exists): continue it with `--resume`, \
+             or pick another --out",
+            opts.out.display(),
+            f.display()
+        )));
+    }
     let chunks = chunk_paths(&opts.data)?;
     if chunks.is_empty() {
         return Err(Error::Io(format!(

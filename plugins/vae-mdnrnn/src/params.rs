@@ -192,10 +192,8 @@ pub fn save(path: &Path, params: &Params, optimisers: &[(&str, &Adam)], meta: &[
     ));
     candle_core::safetensors::save(&map, &tmp)
         .map_err(|e| Error::Io(format!("cannot write {}: {e}", tmp.display())))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::Io(format!("cannot write {}: {e}", path.display()))
-    })
+    wm_core::sync_file(&tmp)?;
+    wm_core::persist(&tmp, path)
 }
 
 /// Loads what [`save`] wrote. Every tensor is checked (presence, shape, finiteness) before
