@@ -497,3 +497,91 @@ fn train_wm_resume_continues_the_saved_run() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("train_wm_state.json"));
 }
+
+/// A second fresh run into a directory that holds a run is refused, names the ways out
+/// (`--resume`, another name, `--overwrite`) and touches nothing; `--overwrite` replaces it.
+#[test]
+fn a_second_run_into_a_run_directory_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = format!("run.out_dir={:?}", dir.path().to_str().unwrap());
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "--env",
+            "reach",
+            "--policy",
+            "random",
+            "--set",
+            "run.total_steps=512",
+            "--set",
+            &out_dir,
+            "--set",
+            "run.name=\"r\"",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let ok = |a: Vec<String>| run_ok(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    ok(args(&[]));
+    let run = dir.path().join("r");
+    let snapshot = |p: &std::path::Path| -> Vec<(String, Vec<u8>)> {
+        let mut files = vec![];
+        for f in ["config.toml", "metrics.jsonl", "checkpoints/latest"] {
+            files.push((f.to_string(), std::fs::read(p.join(f)).unwrap()));
+        }
+        files
+    };
+    let before = snapshot(&run);
+    let out = wmrun().args(args(&["--set", "run.seed=9"])).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("already holds a run") && err.contains("--resume") && err.contains("run.name") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(snapshot(&run), before, "the first run was touched");
+    ok(args(&["--set", "run.seed=9", "--overwrite"]));
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("seed = 9"), "{config}");
+}
+
+/// `wmrun eval` writes eval.json with the summary statistics, and refuses a seed range that
+/// holds one of the run's training episodes.
+#[test]
+fn eval_writes_json_and_refuses_training_seeds() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(&[
+        "--env",
+        "reach",
+        "--policy",
+        "random",
+        "--set",
+        "run.total_steps=512",
+        "--set",
+        "run.num_envs=2",
+        "--set",
+        &format!("run.out_dir={:?}", dir.path().to_str().unwrap()),
+        "--set",
+        "run.name=\"e\"",
+    ]);
+    let first = wm_core::vec_env::episode_seed(0, 0, 0).to_string();
+    let run = dir.path().join("e");
+    let out = run_ok(&["eval", run.to_str().unwrap(), "--episodes", "4"]);
+    assert!(out.contains("4 episodes, return") && out.contains("min "), "{out}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(report["returns"].as_array().unwrap().len(), 4);
+    for k in ["mean", "std", "min", "max", "seed", "checkpoint"] {
+        assert!(!report[k].is_null(), "eval.json has no {k}: {report}");
+    }
+    // The first training episode of env 0 is seeded episode_seed(0, 0, 0).
+    let out = wmrun()
+        .args(["eval", run.to_str().unwrap(), "--episodes", "1", "--seed", &first])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("training episode") && err.contains(&first), "{err}");
+}

@@ -92,7 +92,9 @@ fn ppo_latent_learns_reach() {
 /// and input normalisation, the early end of stalled training episodes) on carracing's cheap
 /// vector observations: 40,960 decisions (164k frames) must drive a good part of the track
 /// on 10 held-out tracks. Random driving scores about -50 and cannot pass 300; this
-/// configuration measured 666 (release build, 2026-12-18).
+/// configuration (the recipe with the small, faster-learning `[64]` trunk at lr 3e-4, as
+/// vector observations need no precise line) measured 592 on these 10 tracks (release build,
+/// 2026-12-18).
 #[test]
 fn ppo_latent_learns_to_drive_carracing_from_vector_observations() {
     let dir = tempfile::tempdir().unwrap();
@@ -108,6 +110,10 @@ fn ppo_latent_learns_to_drive_carracing_from_vector_observations() {
             "env.observation=\"vector\"",
             "--set",
             "run.total_steps=40960",
+            "--set",
+            "policy.hidden=[64]",
+            "--set",
+            "policy.learning_rate=0.0003",
             "--set",
             "run.eval_every=0",
             "--set",
