@@ -538,7 +538,10 @@ fn a_second_run_into_a_run_directory_is_refused() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("already holds a run") && err.contains("--resume") && err.contains("run.name") && err.contains("--overwrite"),
+        err.contains("already holds a run")
+            && err.contains("--resume")
+            && err.contains("run.name")
+            && err.contains("--overwrite"),
         "{err}"
     );
     assert_eq!(snapshot(&run), before, "the first run was touched");
