@@ -74,7 +74,7 @@ def main():
             else:
                 ax.plot(grid / scale, ys.mean(0), label=name)
                 ax.fill_between(grid / scale, ys.min(0), ys.max(0), alpha=0.2)
-    for ax, xlabel in ((axes[0], "env frames (millions, pretraining included)"), (axes[1], "wall-clock minutes (evaluations excluded)")):
+    for ax, xlabel in ((axes[0], "env frames (millions; a run that pretrains counts its pretraining)"), (axes[1], "wall-clock minutes (evaluations excluded, pretraining as above)")):
         ax.axhline(900, color="grey", lw=0.8, ls="--")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("eval mean return, deterministic policy")
