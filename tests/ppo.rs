@@ -219,9 +219,10 @@ fn ppo_pixels_learns_reach_from_pixels() {
     );
 }
 
-/// The whole loop with a world model (features, world-model updates, imagination) killed
-/// with SIGKILL after its first checkpoint and resumed gives exactly the metrics of an
-/// uninterrupted run, and nothing checkpointed is lost.
+/// The whole loop with a world model (features, world-model updates, imagination) and the
+/// driving recipe's options (input normalisation, the early end of stalled episodes,
+/// evaluation during training) killed with SIGKILL after its first checkpoint and resumed
+/// gives exactly the metrics of an uninterrupted run, and nothing checkpointed is lost.
 #[test]
 fn resume_after_sigkill_gives_the_same_curve() {
     let dir = tempfile::tempdir().unwrap();
@@ -250,6 +251,14 @@ fn resume_after_sigkill_gives_the_same_curve() {
         "run.total_steps=7680",
         "--set",
         "policy.normalize_rewards=true",
+        "--set",
+        "policy.normalize_inputs=true",
+        "--set",
+        "run.stall_steps=6",
+        "--set",
+        "run.eval_every=4",
+        "--set",
+        "run.eval_episodes=3",
     ];
     let mut a = args(&common, dir.path(), "whole");
     a.extend(FAST.iter().map(|s| s.to_string()));
