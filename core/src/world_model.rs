@@ -49,6 +49,9 @@ impl Mixture {
     pub fn dims(&self) -> Result<(usize, usize, usize)> {
         let (w, m, s) = (self.weights.shape(), self.means.shape(), self.stds.shape());
         match (w, m) {
+            ([_, 0], _) => Err(Error::Shape(
+                "a mixture with zero components: the world model must predict at least one".into(),
+            )),
             ([b, k], [b2, k2, l]) if b == b2 && k == k2 && s == m => Ok((*b, *k, *l)),
             _ => Err(Error::Shape(format!(
                 "mixture weights {w:?}, means {m:?}, stds {s:?}: expected [B,K], [B,K,L], [B,K,L]"
@@ -265,5 +268,23 @@ mod tests {
         let mut m = two_component();
         m.stds = Tensor::from_f32(&[1, 1, 2], vec![1.0, 1.0]).unwrap();
         assert!(m.dims().is_err());
+    }
+
+    /// A mixture of zero components is an error (sampling one chose component `0 - 1`).
+    #[test]
+    fn zero_components_are_refused() {
+        let empty = Mixture {
+            weights: Tensor::from_f32(&[1, 0], vec![]).unwrap(),
+            means: Tensor::from_f32(&[1, 0, 1], vec![]).unwrap(),
+            stds: Tensor::from_f32(&[1, 0, 1], vec![]).unwrap(),
+        };
+        let e = empty.sample_seeded(1, 1.0).unwrap_err();
+        assert!(e.to_string().contains("zero components"), "{e}");
+        assert!(
+            empty.mean().is_err()
+                && empty
+                    .log_prob(Tensor::zeros(crate::DType::F32, &[1, 1]).view())
+                    .is_err()
+        );
     }
 }

@@ -361,13 +361,7 @@ pub fn play(
             ActMode::Deterministic
         };
         let out = agent.policy.act(x.view(), mode)?;
-        if out.actions.shape().first() != Some(&n) {
-            return Err(Error::Shape(format!(
-                "policy `{}` returned actions of shape {:?} for {n} inputs",
-                config.policy.name,
-                out.actions.shape()
-            )));
-        }
+        crate::rollout::check_act(&out, n, &spec.action_space)?;
         if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
             *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
         }

@@ -18,7 +18,7 @@ use indicatif::ProgressBar;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use wm_core::batch::rollout;
-use wm_core::{ActMode, Error, Result, Tensor, TensorDict, VecEnv};
+use wm_core::{ActMode, ActOutput, Error, Result, Space, Tensor, TensorDict, VecEnv};
 
 /// What one real rollout recorded besides the policy's batch, for imagination and the
 /// world-model update. Every list is empty when it was not kept.
@@ -86,6 +86,7 @@ pub(crate) fn collect(
         let obs = venv.observations().clone();
         let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
         let out = agent.policy.act(x.view(), ActMode::Stochastic { seed: rng.random() })?;
+        check_act(&out, n, &venv.spec().action_space)?;
         let step = venv.step(out.actions.view())?;
         let dones: Vec<bool> = (0..n).map(|i| step.done(i)).collect();
         let done_rows: Vec<usize> = (0..n).filter(|&i| dones[i]).collect();
@@ -102,6 +103,12 @@ pub(crate) fn collect(
         }
         if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut *state, &z) {
             let pred = wm.predict(s.view(), z.view(), out.actions.view())?;
+            check_rows(
+                &pred.state,
+                n,
+                s.shape().get(1).copied().unwrap_or(0),
+                "a recurrent state",
+            )?;
             *s = pred.state;
             for (i, tr) in step.truncated.iter().enumerate() {
                 if *tr && !step.terminated[i] {
@@ -176,6 +183,51 @@ pub(crate) fn collect(
         episodes,
         n,
     })
+}
+
+/// Checks a policy's answer for `n` inputs before the host uses it: actions of shape
+/// `[n, ...action]` and the action space's dtype, finite float actions, and one
+/// log-probability and value per input. A plugin that breaks this gets an error naming
+/// what it returned, instead of a panic deeper in the host.
+pub(crate) fn check_act(out: &ActOutput, n: usize, space: &Space) -> Result<()> {
+    let mut want = vec![n];
+    want.extend(space.shape());
+    if out.actions.shape() != want.as_slice() || out.actions.dtype() != space.dtype() {
+        return Err(Error::Shape(format!(
+            "the policy returned {} actions of shape {:?} for {n} inputs; the action space needs {} {want:?}",
+            out.actions.dtype(),
+            out.actions.shape(),
+            space.dtype()
+        )));
+    }
+    if let Some(v) = out.actions.as_f32()
+        && let Some(i) = v.iter().position(|x| !x.is_finite())
+    {
+        return Err(Error::InvalidValue(format!(
+            "the policy returned action element {i} = {} (NaN or infinite)",
+            v[i]
+        )));
+    }
+    if out.log_probs.len() != n || out.values.len() != n {
+        return Err(Error::Shape(format!(
+            "the policy returned {} log-probabilities and {} values for {n} inputs (one each per input)",
+            out.log_probs.len(),
+            out.values.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Checks that a world model's output `t` for `n` rows is `[n, width]` f32.
+pub(crate) fn check_rows(t: &Tensor, n: usize, width: usize, what: &str) -> Result<()> {
+    if t.shape() != [n, width] || t.dtype() != wm_core::DType::F32 {
+        return Err(Error::Shape(format!(
+            "the world model returned {what} of {} {:?} for {n} rows; its spec says f32 [{n}, {width}]",
+            t.dtype(),
+            t.shape()
+        )));
+    }
+    Ok(())
 }
 
 /// A `[0, ...]` tensor with the row shape and dtype of a `[B, ...]` one.
@@ -602,5 +654,79 @@ mod tests {
         let mut odd = to_dict(&a, false, false).unwrap();
         odd.insert("ppo/surprise", Tensor::vector(vec![1.0]));
         assert!(merge(&[odd.clone(), odd]).is_err());
+    }
+}
+
+#[cfg(test)]
+mod plugin_output_tests {
+    use super::*;
+    use crate::registry::Registry;
+    use rand::SeedableRng;
+    use wm_core::{Metrics, PluginKind, Policy, PolicySpec};
+
+    /// A policy that answers with whatever it was built to: too few rows, NaN, too few values.
+    struct Broken {
+        spec: PolicySpec,
+        kind: u8,
+    }
+
+    impl Policy for Broken {
+        fn spec(&self) -> PolicySpec {
+            self.spec.clone()
+        }
+        fn act(&mut self, inputs: wm_core::TensorView<'_>, _: ActMode) -> Result<ActOutput> {
+            let n = inputs.shape()[0];
+            let a = self.spec.action_space.shape()[0];
+            let (rows, fill, values) = match self.kind {
+                0 => (n - 1, 0.0, n),
+                1 => (n, f32::NAN, n),
+                _ => (n, 0.0, n - 1),
+            };
+            Ok(ActOutput {
+                actions: Tensor::from_f32(&[rows, a], vec![fill; rows * a])?,
+                log_probs: vec![0.0; n],
+                values: vec![0.0; values],
+            })
+        }
+        fn learn(&mut self, _: &TensorDict) -> Result<Metrics> {
+            Ok(Metrics::new())
+        }
+        fn save(&self, _: &std::path::Path) -> Result<()> {
+            Ok(())
+        }
+        fn load(&mut self, _: &std::path::Path) -> Result<()> {
+            Ok(())
+        }
+    }
+
+    /// Wrong-shaped actions, NaN actions and a missing value are errors that say what the
+    /// policy returned, not panics in the host.
+    #[test]
+    fn bad_policy_outputs_are_errors_not_panics() {
+        let r = Registry::builtin();
+        let e = r.find(PluginKind::Env, "reach").unwrap();
+        for (kind, says) in [(0u8, "actions of shape"), (1, "NaN"), (2, "values")] {
+            let envs = (0..3).map(|_| e.make_env(&serde_json::Value::Null).unwrap()).collect();
+            let mut venv = VecEnv::new(envs, 1).unwrap();
+            venv.reset(Some(0)).unwrap();
+            let spec = venv.spec().clone();
+            let mut agent = crate::train::Agent {
+                world_model: None,
+                policy: Box::new(Broken {
+                    spec: PolicySpec {
+                        input_space: spec.observation_space.clone(),
+                        action_space: spec.action_space.clone(),
+                    },
+                    kind,
+                }),
+            };
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+            let bar = indicatif::ProgressBar::hidden();
+            let err = match collect(&mut agent, &mut venv, &mut None, None, 4, false, &mut rng, &bar) {
+                Err(e) => e.to_string(),
+                Ok(_) => panic!("kind {kind}: a broken policy output was accepted"),
+            };
+            assert!(err.contains(says), "kind {kind}: {err}");
+        }
     }
 }

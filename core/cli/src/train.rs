@@ -164,8 +164,12 @@ impl Agent {
     pub fn inputs(&mut self, obs: TensorView<'_>, state: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
         match (&mut self.world_model, state) {
             (Some(wm), Some(s)) => {
+                let n = obs.shape().first().copied().unwrap_or(0);
+                let spec = wm.spec();
                 let z = wm.encode(obs)?;
+                crate::rollout::check_rows(&z, n, spec.latent_dim, "latents")?;
                 let f = wm.features(z.view(), s.view())?;
+                crate::rollout::check_rows(&f, n, spec.feature_dim, "features")?;
                 Ok((f, Some(z)))
             }
             _ => Ok((obs.to_tensor(), None)),
