@@ -699,6 +699,7 @@ fn imagine(
     rng: &mut ChaCha8Rng,
 ) -> Result<TensorDict> {
     let wm = agent.world_model.as_mut().expect("imagination needs a world model");
+    let action_space = wm.spec().action_space;
     let (h, m) = (run.imagination_horizon, run.imagination_starts);
     let t_len = d.latents.len();
     let pick = |rng: &mut ChaCha8Rng| (rng.random_range(0..t_len), rng.random_range(0..n));
@@ -713,6 +714,7 @@ fn imagine(
     for step in 0..h {
         let f = wm.features(z.view(), s.view())?;
         let out = agent.policy.act(f.view(), ActMode::Stochastic { seed: rng.random() })?;
+        crate::rollout::check_act(&out, m, &action_space)?;
         let p = wm.predict(s.view(), z.view(), out.actions.view())?;
         let next = wm.sample(&p, run.imagination_temperature as f32, rng.random())?;
         let ended: Vec<bool> = p
