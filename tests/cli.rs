@@ -573,8 +573,7 @@ fn eval_writes_json_and_refuses_training_seeds() {
     let run = dir.path().join("e");
     let out = run_ok(&["eval", run.to_str().unwrap(), "--episodes", "4"]);
     assert!(out.contains("4 episodes, return") && out.contains("min "), "{out}");
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    let report = common::eval_report(&run);
     assert_eq!(report["returns"].as_array().unwrap().len(), 4);
     for k in ["mean", "std", "min", "max", "seed", "checkpoint"] {
         assert!(!report[k].is_null(), "eval.json has no {k}: {report}");

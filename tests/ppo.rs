@@ -125,8 +125,7 @@ fn ppo_latent_learns_to_drive_carracing_from_vector_observations() {
     run_ok(&a);
     let run = dir.path().join("car");
     let out = run_ok(&["eval", run.to_str().unwrap(), "--episodes", "10"]);
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    let report = common::eval_report(&run);
     let mean = report["mean"].as_f64().unwrap();
     assert!(
         mean >= 300.0,
@@ -163,8 +162,7 @@ fn stalled_episodes_end_in_training_only() {
     let run = dir.path().join("s");
     let train_len = metrics(&run).last().unwrap()["length_mean"].as_f64().unwrap();
     run_ok(&["eval", run.to_str().unwrap(), "--episodes", "10"]);
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    let report = common::eval_report(&run);
     let lengths: Vec<u64> = report["lengths"]
         .as_array()
         .unwrap()

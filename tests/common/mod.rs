@@ -80,3 +80,9 @@ pub fn run_ok<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String
     );
     String::from_utf8(out.stdout).unwrap()
 }
+
+/// The `eval.json` that `wmrun eval` wrote into a run directory.
+pub fn eval_report(run: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(run.join("eval.json")).expect("wmrun eval writes eval.json");
+    serde_json::from_str(&text).expect("eval.json is JSON")
+}
