@@ -72,8 +72,8 @@ def main():
                 rows = data[members[0]]
                 ax.plot([r[key] / scale for r in rows], [r["eval/return_mean"] for r in rows], marker=".", label=name)
             else:
-                ax.plot(grid / scale, ys.mean(0), label=name)
-                ax.fill_between(grid / scale, ys.min(0), ys.max(0), alpha=0.2)
+                (line,) = ax.plot(grid / scale, ys.mean(0), label=name)
+                ax.fill_between(grid / scale, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
     for ax, xlabel in ((axes[0], "env frames (millions; a run that pretrains counts its pretraining)"), (axes[1], "wall-clock minutes (evaluations excluded, pretraining as above)")):
         ax.axhline(900, color="grey", lw=0.8, ls="--")
         ax.set_xlabel(xlabel)
