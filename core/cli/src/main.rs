@@ -240,6 +240,12 @@ fn main() -> ExitCode {
     };
     // SAFETY: as above.
     unsafe { wm_nn::use_candle_threads_default() };
+    // SAFETY: as above. A closed stdout (`wmrun eval RUN | head -1`) ends the process quietly,
+    // as for any Unix tool, instead of a panic in println!.
+    #[cfg(unix)]
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,
