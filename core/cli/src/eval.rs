@@ -90,35 +90,56 @@ pub struct EvalReport {
     pub training_seeds_checked: usize,
 }
 
+/// Summary statistics of a list of episode returns.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReturnStats {
+    /// Mean.
+    pub mean: f64,
+    /// Population standard deviation.
+    pub std: f64,
+    /// Lowest return.
+    pub min: f64,
+    /// Highest return.
+    pub max: f64,
+    /// Share of returns at or above the threshold, when there is one.
+    pub share_at_threshold: Option<f64>,
+}
+
+impl ReturnStats {
+    /// The statistics of `returns` (and their share at or above `threshold`).
+    pub fn of(returns: &[f64], threshold: Option<f64>) -> Self {
+        let n = returns.len().max(1) as f64;
+        let mean = returns.iter().sum::<f64>() / n;
+        let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+        let (min, max) = returns.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
+            (lo.min(r), hi.max(r))
+        });
+        ReturnStats {
+            mean,
+            std: var.sqrt(),
+            min,
+            max,
+            share_at_threshold: threshold.map(|t| returns.iter().filter(|&&r| r >= t).count() as f64 / n),
+        }
+    }
+}
+
 impl EvalReport {
-    /// Mean and (population) standard deviation of the returns.
-    pub fn mean_std(&self) -> (f64, f64) {
-        let n = self.returns.len().max(1) as f64;
-        let mean = self.returns.iter().sum::<f64>() / n;
-        let var = self.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
-        (mean, var.sqrt())
-    }
-
-    /// The lowest and highest return.
-    pub fn min_max(&self) -> (f64, f64) {
-        self.returns
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
-                (lo.min(r), hi.max(r))
-            })
-    }
-
-    /// The share of episodes with a return at or above the threshold, if there is one.
-    pub fn share_solved(&self) -> Option<f64> {
-        let t = self.threshold?;
-        Some(self.returns.iter().filter(|&&r| r >= t).count() as f64 / self.returns.len().max(1) as f64)
+    /// The statistics of the returns.
+    pub fn stats(&self) -> ReturnStats {
+        ReturnStats::of(&self.returns, self.threshold)
     }
 
     /// The one-line summary `wmrun eval` prints.
     pub fn summary(&self) -> String {
-        let (mean, std) = self.mean_std();
-        let (lo, hi) = self.min_max();
-        let solved = match (self.threshold, self.share_solved()) {
+        let ReturnStats {
+            mean,
+            std,
+            min: lo,
+            max: hi,
+            share_at_threshold,
+        } = self.stats();
+        let solved = match (self.threshold, share_at_threshold) {
             (Some(t), Some(s)) => format!(", {:.0}% at >= {t}", 100.0 * s),
             _ => String::new(),
         };
@@ -139,14 +160,13 @@ impl EvalReport {
     /// The report as pretty JSON, with the summary statistics added.
     pub fn to_json(&self) -> Result<String> {
         let mut v = serde_json::to_value(self)?;
-        let (mean, std) = self.mean_std();
-        let (lo, hi) = self.min_max();
+        let st = self.stats();
         let m = v.as_object_mut().expect("a struct is an object");
-        m.insert("mean".into(), mean.into());
-        m.insert("std".into(), std.into());
-        m.insert("min".into(), lo.into());
-        m.insert("max".into(), hi.into());
-        if let Some(s) = self.share_solved() {
+        m.insert("mean".into(), st.mean.into());
+        m.insert("std".into(), st.std.into());
+        m.insert("min".into(), st.min.into());
+        m.insert("max".into(), st.max.into());
+        if let Some(s) = st.share_at_threshold {
             m.insert("share_at_threshold".into(), s.into());
         }
         Ok(serde_json::to_string_pretty(&v)?)

@@ -1194,20 +1194,14 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             };
             bar.set_message(format!("evaluating on {} tracks", run.eval_episodes));
             let (returns, _) = crate::eval::play(registry, &config, &mut agent, &opts)?;
-            let k = returns.len() as f64;
-            let mean = returns.iter().sum::<f64>() / k;
-            let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / k).sqrt();
-            eval_metrics.insert("eval/return_mean".into(), mean);
-            eval_metrics.insert("eval/return_std".into(), std);
-            eval_metrics.insert(
-                "eval/return_min".into(),
-                returns.iter().copied().fold(f64::INFINITY, f64::min),
-            );
-            if let Some(t) = spec.metadata.get("reward_threshold").and_then(|t| t.as_f64()) {
-                eval_metrics.insert(
-                    "eval/share_at_threshold".into(),
-                    returns.iter().filter(|&&r| r >= t).count() as f64 / k,
-                );
+            let threshold = spec.metadata.get("reward_threshold").and_then(|t| t.as_f64());
+            let st = crate::eval::ReturnStats::of(&returns, threshold);
+            let mean = st.mean;
+            eval_metrics.insert("eval/return_mean".into(), st.mean);
+            eval_metrics.insert("eval/return_std".into(), st.std);
+            eval_metrics.insert("eval/return_min".into(), st.min);
+            if let Some(share) = st.share_at_threshold {
+                eval_metrics.insert("eval/share_at_threshold".into(), share);
             }
             if best_eval.is_none_or(|b| mean > b) {
                 best_eval = Some(mean);
