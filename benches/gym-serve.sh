@@ -12,6 +12,8 @@ SERVERS="${SERVERS:-1 2}"
 STEPS="${STEPS:-2000}"
 if [ -z "${WMRUN:-}" ]; then
   cargo build --release --locked -q
+  # The gym bridge, opened by wmrun from beside it (docs/GYM.md).
+  PYO3_PYTHON="${PYO3_PYTHON:-$PWD/.venv/bin/python}" cargo build --release --locked -q -p wm-env-gym-cdylib
   WMRUN=target/release/wmrun
 fi
 W="$WMRUN"

@@ -1,6 +1,7 @@
 """Per-step cost of the gym: bridge against a plain Python loop on the same gymnasium env.
 
-Usage (in the project venv, after `cargo build --release` with PYO3_PYTHON=.venv/bin/python):
+Usage (in the project venv, after `cargo build --release` and, for the bridge beside it,
+`PYO3_PYTHON=.venv/bin/python cargo build --release -p wm-env-gym-cdylib`):
 
     .venv/bin/python benches/gym_bridge.py [--steps 20000] [--carracing-steps 1000]
         [--highway-steps 300] [--wmrun target/release/wmrun]

@@ -169,6 +169,16 @@ fn config_errors_name_the_key_and_exit_2() {
     let out = wmrun().args(["--env", "reech", "--policy", "random"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("Did you mean reach"));
 
+    // Usage errors exit 2, as clap's own do; failures while running exit 1 (below and in
+    // a_missing_plugin_file_is_a_clear_error).
+    let out = wmrun().output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to do"));
+    let out = wmrun().args(["eval", "--no-such-flag"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let out = wmrun().args(["eval", "/nonexistent/run"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("c.toml");
     std::fs::write(
@@ -207,7 +217,7 @@ fn a_missing_plugin_file_is_a_clear_error() {
         .args(["plugins", "--plugin", "/nonexistent/libx.so"])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no such file"));
 }
 
@@ -345,7 +355,7 @@ fn collect_then_train_wm_writes_checkpoint_metrics_and_pictures() {
         ])
         .output()
         .unwrap();
-    assert_eq!(res.status.code(), Some(2));
+    assert_eq!(res.status.code(), Some(1));
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(
         err.contains(last.file_name().unwrap().to_str().unwrap()) && err.contains("truncated"),
@@ -473,7 +483,7 @@ fn train_wm_resume_continues_the_saved_run() {
     std::fs::write(a.join("world_model.ckpt"), b"not a checkpoint").unwrap();
     let kept = files(&a);
     let out = train(&a, "6", true);
-    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains(a.join("world_model.ckpt").to_str().unwrap())
@@ -485,7 +495,7 @@ fn train_wm_resume_continues_the_saved_run() {
     std::fs::remove_file(a.join("world_model.ckpt")).unwrap();
     let kept = files(&a);
     let out = train(&a, "6", true);
-    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("cannot resume") && err.contains("world_model.ckpt"),
@@ -494,7 +504,7 @@ fn train_wm_resume_continues_the_saved_run() {
     assert!(files(&a) == kept, "files changed by a failed resume");
     // And a directory without a saved state cannot be resumed.
     let out = train(&dir.path().join("none"), "2", true);
-    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("train_wm_state.json"));
 }
 
@@ -535,7 +545,7 @@ fn a_second_run_into_a_run_directory_is_refused() {
     };
     let before = snapshot(&run);
     let out = wmrun().args(args(&["--set", "run.seed=9"])).output().unwrap();
-    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("already holds a run")

@@ -31,6 +31,7 @@ fn check_entry(e: &Entry, spaces: &[(wm_core::Space, wm_core::Space)]) -> Vec<St
                     input_space: i.clone(),
                     action_space: a.clone(),
                     seed: 3,
+                    planned_updates: None,
                 };
                 reports.push(check_policy(&e.name, &ctx, &mut || e.make_policy(&Json::Null, &ctx)));
             }
@@ -80,17 +81,15 @@ fn policy_spaces() -> Vec<(wm_core::Space, wm_core::Space)> {
 #[test]
 fn every_builtin_plugin_passes_from_its_cdylib() {
     let mut r = Registry::default();
-    let mut libs = vec![
+    let libs = [
         "wm_env_reach_cdylib",
         "wm_env_carracing_cdylib",
         "wm_policy_random_cdylib",
         "wm_linear_wm_cdylib",
         "wm_vae_mdnrnn_cdylib",
         "wm_ppo_cdylib",
+        "wm_env_gym_cdylib",
     ];
-    if cfg!(feature = "python") {
-        libs.push("wm_env_gym_cdylib");
-    }
     for lib in libs {
         r.load_library(&cdylib(lib)).unwrap();
     }

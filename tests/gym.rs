@@ -1,9 +1,7 @@
 //! Training through the gym bridge (issue 7), as a user runs it: highway-env's Grayscale
 //! observation (channels-first stacked frames) through the paper's loop with `vae-mdnrnn`.
-//! Needs the project venv (`bash .ci/test` makes it); without the `python` feature there is
-//! nothing to test.
-
-#![cfg(feature = "python")]
+//! Needs the project venv and the bridge library beside the binary
+//! (`target/debug/libwm_env_gym_cdylib.so`); `bash .ci/test` makes both.
 
 mod common;
 

@@ -52,6 +52,13 @@ pub struct PolicyContext {
     /// Seed for weight initialisation and any other randomness at creation.
     #[serde(default)]
     pub seed: u64,
+    /// How many times the host plans to call [`Policy::learn`] over the whole run, when it
+    /// knows (a training run: its iterations, times two with imagination); `None` when the
+    /// policy is only acted with (evaluation, collection) or the host cannot tell. A learner
+    /// may derive schedules from it (PPO's `anneal_updates = "auto"`). Left out of the JSON
+    /// when `None`, so contexts stay readable by plugins built before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planned_updates: Option<u64>,
 }
 
 /// A policy. Inputs and outputs are batch-first.

@@ -107,6 +107,7 @@ pub fn collect(registry: &Registry, opts: &CollectOptions) -> Result<CollectSumm
         input_space: spec.observation_space.clone(),
         action_space: spec.action_space.clone(),
         seed: opts.seed,
+        planned_updates: None,
     };
     let mut policy = pentry.make_policy(&pconfig, &ctx).map_err(|e| e.in_section("policy"))?;
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::Io(format!("cannot create {}: {e}", opts.out.display())))?;

@@ -251,9 +251,26 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e}");
-            ExitCode::from(2)
+            ExitCode::from(exit_status(&e))
         }
     }
+}
+
+/// The exit status of a failed command, as Unix tools have it: 2 for a usage error (a wrong
+/// config key or value: the command must change; clap's own flag errors exit 2 too), 1 for
+/// everything that failed while running (a missing or corrupt file, a broken plugin, a dead
+/// simulator, ...).
+fn exit_status(e: &Error) -> u8 {
+    match e {
+        Error::Config { .. } => 2,
+        _ => 1,
+    }
+}
+
+/// Prints a usage error and gives its exit status (2).
+fn usage(message: &str) -> ExitCode {
+    eprintln!("error: {message}");
+    ExitCode::from(2)
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {
@@ -268,7 +285,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         || t.overwrite
         || !t.sets.is_empty();
     if cli.command.is_some() && has_train_args {
-        return Err(Error::other(
+        return Ok(usage(
             "training options (--env, --policy, --world-model, --config, --preset, --seed, --set) go after the subcommand, e.g. `wmrun train --env reach --policy random`",
         ));
     }
@@ -276,7 +293,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Some(Command::Train(a)) => train(&registry()?, a),
         None => {
             if cli.train.env.is_none() && cli.train.policy.is_none() && cli.train.config.is_none() {
-                return Err(Error::other(
+                return Ok(usage(
                     "nothing to do: pass --env and --policy (or --config), or a subcommand; see `wmrun --help`",
                 ));
             }
@@ -642,6 +659,7 @@ fn check(plugin_paths: &[PathBuf], a: CheckArgs) -> Result<ExitCode> {
                         input_space: obs.clone(),
                         action_space: act.clone(),
                         seed: a.seed,
+                        planned_updates: None,
                     };
                     check_policy(&e.name, &ctx, &mut || e.make_policy(&config, &ctx))
                 })

@@ -1,7 +1,15 @@
 //! The plugin registry: built-in plugins (linked in) and plugins loaded from libraries
 //! (`--plugin PATH`, `WMRUN_PLUGIN_PATH`), looked up by kind and name the same way.
+//!
+//! **The gym bridge** (`gym:` envs, gymnasium through embedded Python) is not linked into the
+//! default binary, so `wmrun` starts on a machine without libpython: its library,
+//! `libwm_env_gym_cdylib.so` (`cargo build --release -p wm-env-gym-cdylib`), is found at
+//! start-up ([`gym_bridge_path`]) but only opened when a `gym:` env is first asked for, and a
+//! bridge that is missing or cannot load is an error naming what to build or install. The
+//! `python` feature links it in instead.
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
 use wm_abi::PluginHandle;
 use wm_core::plugin::{Factory, Json};
 use wm_core::{Env, Error, PluginKind, Policy, PolicyContext, Result, StaticPlugin, WorldModel, WorldModelContext};
@@ -70,6 +78,8 @@ impl std::fmt::Display for Origin {
 enum Source {
     Static(&'static StaticPlugin),
     Dynamic(PluginHandle),
+    /// A library opened on first use (the gym bridge).
+    Deferred(Arc<Deferred>),
     /// The `dream:` family, holding the registry it builds base envs and world models from.
     Dream(Box<Registry>),
 }
@@ -101,12 +111,74 @@ impl std::fmt::Debug for Entry {
     }
 }
 
+/// A plugin in a library that is opened the first time it is used (clones share it).
+struct Deferred {
+    path: PathBuf,
+    kind: PluginKind,
+    name: String,
+    /// What to do when the library cannot be opened.
+    remedy: &'static str,
+    handle: OnceLock<std::result::Result<PluginHandle, String>>,
+}
+
+impl Deferred {
+    fn handle(&self) -> Result<&PluginHandle> {
+        let opened = self.handle.get_or_init(|| {
+            let handles = wm_abi::load_library(&self.path).map_err(|e| e.to_string())?;
+            handles
+                .into_iter()
+                .find(|h| h.kind == self.kind && h.name == self.name)
+                .ok_or_else(|| format!("it has no {} plugin called `{}`", self.kind, self.name))
+        });
+        opened.as_ref().map_err(|e| {
+            Error::Load(format!(
+                "cannot open the `{}` plugin library {}: {e}. {}",
+                self.name,
+                self.path.display(),
+                self.remedy
+            ))
+        })
+    }
+}
+
+/// The gym bridge's library file name.
+pub const GYM_BRIDGE_LIBRARY: &str = if cfg!(target_os = "macos") {
+    "libwm_env_gym_cdylib.dylib"
+} else {
+    "libwm_env_gym_cdylib.so"
+};
+
+/// The environment variable naming the gym bridge library, where it is not beside `wmrun`.
+pub const GYM_BRIDGE_VAR: &str = "WMRUN_GYM_BRIDGE";
+
+const GYM_BRIDGE_BUILD: &str = "Build it with `cargo build --release -p wm-env-gym-cdylib` (needs Python 3 with its \
+     shared libpython; docs/GYM.md), against the Python you run it with";
+
+/// Where the gym bridge library is: `$WMRUN_GYM_BRIDGE` if set (whether or not the file
+/// exists, so a wrong path is reported), else [`GYM_BRIDGE_LIBRARY`] beside the executable,
+/// one directory up (cargo's `target/<profile>/deps` test binaries) or in `../lib/wmrun/`.
+pub fn gym_bridge_path() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os(GYM_BRIDGE_VAR).filter(|p| !p.is_empty()) {
+        return Some(PathBuf::from(p));
+    }
+    let exe = std::env::current_exe().ok()?;
+    let dir = exe.parent()?;
+    [
+        dir.join(GYM_BRIDGE_LIBRARY),
+        dir.join("..").join(GYM_BRIDGE_LIBRARY),
+        dir.join("../lib/wmrun").join(GYM_BRIDGE_LIBRARY),
+    ]
+    .into_iter()
+    .find(|p| p.is_file())
+}
+
 impl Entry {
     /// Validates a config and fills in its defaults.
     pub fn resolve_config(&self, config: &Json) -> Result<Json> {
         match &self.source {
             Source::Static(p) => (p.resolve_config)(config),
             Source::Dynamic(h) => h.resolve_config(config),
+            Source::Deferred(d) => d.handle()?.resolve_config(config),
             Source::Dream(_) => wm_core::plugin::resolve_config::<crate::dream::DreamConfig>(config),
         }
     }
@@ -119,6 +191,7 @@ impl Entry {
                 ..
             }) => f(config),
             Source::Dynamic(h) => h.create_env(config),
+            Source::Deferred(d) => d.handle()?.create_env(config),
             Source::Dream(r) => Ok(Box::new(crate::dream::DreamEnv::new(r, config)?)),
             Source::Static(_) => Err(self.wrong_kind(PluginKind::Env)),
         }
@@ -132,6 +205,7 @@ impl Entry {
                 ..
             }) => f(config, context),
             Source::Dynamic(h) => h.create_policy(config, context),
+            Source::Deferred(d) => d.handle()?.create_policy(config, context),
             Source::Static(_) | Source::Dream(_) => Err(self.wrong_kind(PluginKind::Policy)),
         }
     }
@@ -144,6 +218,7 @@ impl Entry {
                 ..
             }) => f(config, context),
             Source::Dynamic(h) => h.create_world_model(config, context),
+            Source::Deferred(d) => d.handle()?.create_world_model(config, context),
             Source::Static(_) | Source::Dream(_) => Err(self.wrong_kind(PluginKind::WorldModel)),
         }
     }
@@ -177,6 +252,24 @@ impl Registry {
                 description: p.description.to_string(),
                 origin: Origin::BuiltIn,
                 source: Source::Static(p),
+            });
+        }
+        if cfg!(not(feature = "python"))
+            && let Some(path) = gym_bridge_path()
+        {
+            r.entries.push(Entry {
+                kind: PluginKind::Env,
+                name: "gym:".into(),
+                version: env!("CARGO_PKG_VERSION").into(),
+                description: "gymnasium envs through embedded Python (the gym bridge, opened on first use)".into(),
+                origin: Origin::Path(path.clone()),
+                source: Source::Deferred(Arc::new(Deferred {
+                    path,
+                    kind: PluginKind::Env,
+                    name: "gym:".into(),
+                    remedy: GYM_BRIDGE_BUILD,
+                    handle: OnceLock::new(),
+                })),
             });
         }
         r.refresh_dream();
@@ -223,6 +316,9 @@ impl Registry {
         let handles = wm_abi::load_library(path)?;
         let mut added = Vec::new();
         for h in handles {
+            // A library named explicitly takes the place of a bridge found beside wmrun.
+            self.entries
+                .retain(|e| !(matches!(e.source, Source::Deferred(_)) && e.kind == h.kind && e.name == h.name));
             if let Some(prev) = self.entries.iter().find(|e| e.kind == h.kind && e.name == h.name) {
                 return Err(Error::Load(format!(
                     "duplicate {} plugin name `{}`: provided by {} and by {}; remove one of them or rename the plugin",
@@ -281,11 +377,14 @@ impl Registry {
             return Ok(e);
         }
         if cfg!(not(feature = "python")) && kind == PluginKind::Env && name.starts_with("gym:") {
-            return Err(Error::other(format!(
-                "`{name}` is a gymnasium env, but this wmrun was built without Python support (the `python` \
-                 feature, on by default). Rebuild with `cargo build --release --features python` (needs Python 3 \
-                 and its libpython; see docs/GYM.md), or load the bridge as a plugin library: `cargo build \
-                 --release -p wm-env-gym-cdylib`, then `--plugin target/release/libwm_env_gym_cdylib.so`."
+            let beside = std::env::current_exe()
+                .ok()
+                .and_then(|e| e.parent().map(|d| d.display().to_string()))
+                .unwrap_or_else(|| "the directory of wmrun".into());
+            return Err(Error::Load(format!(
+                "`{name}` is a gymnasium env, served by the gym bridge library {GYM_BRIDGE_LIBRARY}, which is not \
+                 beside wmrun ({beside}). {GYM_BRIDGE_BUILD}; it is then found in target/release/, or name it with \
+                 {GYM_BRIDGE_VAR}=PATH or --plugin PATH."
             )));
         }
         if cfg!(not(feature = "zenoh")) && kind == PluginKind::Env && name.starts_with("zenoh:") {
@@ -413,7 +512,7 @@ mod tests {
     fn gym_names_reach_the_python_family_or_say_how_to_get_it() {
         let r = Registry::builtin();
         let found = r.lookup(PluginKind::Env, "gym:CartPole-v1", &Json::Null);
-        if cfg!(feature = "python") {
+        if cfg!(feature = "python") || gym_bridge_path().is_some() {
             let (e, cfg) = found.unwrap();
             assert_eq!(
                 (e.name.as_str(), cfg),
@@ -422,8 +521,43 @@ mod tests {
         } else {
             let e = found.err().unwrap().to_string();
             assert!(
-                e.contains("without Python support") && e.contains("--features python"),
+                e.contains(GYM_BRIDGE_LIBRARY) && e.contains("cargo build --release -p wm-env-gym-cdylib"),
                 "{e}"
+            );
+        }
+    }
+
+    /// A bridge library that cannot be opened is found, listed, and reported only when a
+    /// `gym:` env is made: the error names the file and how to build it.
+    #[test]
+    fn a_bridge_that_cannot_load_is_an_error_at_first_use() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(GYM_BRIDGE_LIBRARY);
+        std::fs::write(&path, b"not a library").unwrap();
+        let d = Deferred {
+            path: path.clone(),
+            kind: PluginKind::Env,
+            name: "gym:".into(),
+            remedy: GYM_BRIDGE_BUILD,
+            handle: OnceLock::new(),
+        };
+        let e = Entry {
+            kind: PluginKind::Env,
+            name: "gym:".into(),
+            version: "0".into(),
+            description: String::new(),
+            origin: Origin::Path(path.clone()),
+            source: Source::Deferred(Arc::new(d)),
+        };
+        for _ in 0..2 {
+            let err = e
+                .make_env(&serde_json::json!({"id": "CartPole-v1"}))
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(
+                err.contains(path.to_str().unwrap()) && err.contains("cargo build --release -p wm-env-gym-cdylib"),
+                "{err}"
             );
         }
     }

@@ -33,7 +33,7 @@
 //! uninterrupted run. A run killed at any moment loses at most the work since its last
 //! checkpoint; metrics lines written after that checkpoint are dropped on resume.
 
-use crate::config::RunConfig;
+use crate::config::{RunConfig, RunSection};
 use crate::curve;
 use crate::registry::Registry;
 use crate::rollout::{RealData, Rollout, collect};
@@ -91,6 +91,13 @@ pub fn training_envs(
     })
 }
 
+/// How many times a run of `run` calls `Policy::learn`: one update per iteration of
+/// `num_envs x rollout_steps` decisions, two with imagination.
+pub fn planned_updates(run: &RunSection) -> u64 {
+    let per_iter = (run.num_envs * run.rollout_steps).max(1) as u64;
+    run.total_steps.div_ceil(per_iter) * if run.imagination { 2 } else { 1 }
+}
+
 /// Builds the world model and policy of a config for an env of `spec`, resolving every
 /// plugin config.
 pub fn make_agent(registry: &Registry, config: &mut RunConfig, spec: &EnvSpec) -> Result<Agent> {
@@ -142,6 +149,7 @@ pub fn make_agent(registry: &Registry, config: &mut RunConfig, spec: &EnvSpec) -
         input_space,
         action_space: spec.action_space.clone(),
         seed: config.run.seed,
+        planned_updates: Some(planned_updates(&config.run)),
     };
     let policy = pentry
         .make_policy(&config.policy.config, &pctx)

@@ -18,15 +18,77 @@ pub enum Activation {
     Tanh,
 }
 
+/// The length of the learning-rate anneal: `anneal_updates = N` or `anneal_updates = "auto"`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Anneal {
+    /// Over this many updates (0: no anneal).
+    Updates(u64),
+    /// Over the updates the host plans for the run.
+    Auto,
+}
+
+impl Anneal {
+    /// The number of updates to anneal over (0: none), given the host's plan.
+    pub fn updates(self, planned: Option<u64>) -> Result<u64> {
+        match (self, planned) {
+            (Anneal::Updates(n), _) => Ok(n),
+            (Anneal::Auto, Some(n)) => Ok(n),
+            (Anneal::Auto, None) => Err(Error::config(
+                "anneal_updates",
+                "\"auto\" anneals over the run's planned updates, but this host did not say how many it \
+                 plans (PolicyContext.planned_updates); set a count instead",
+            )),
+        }
+    }
+}
+
+impl Serialize for Anneal {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            Anneal::Updates(n) => s.serialize_u64(*n),
+            Anneal::Auto => s.serialize_str("auto"),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Anneal {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = Anneal;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number of updates (0 for none) or \"auto\" (the run's length)")
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<Anneal, E> {
+                Ok(Anneal::Updates(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<Anneal, E> {
+                u64::try_from(v)
+                    .map(Anneal::Updates)
+                    .map_err(|_| E::invalid_value(serde::de::Unexpected::Signed(v), &self))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<Anneal, E> {
+                match v {
+                    "auto" => Ok(Anneal::Auto),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
 /// The PPO configuration. Every field has a default; see the module docs for where they come from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
     /// Adam learning rate. Default 1e-4.
     pub learning_rate: f64,
-    /// Anneal the learning rate linearly to 0 over this many updates (calls of `learn`);
-    /// 0 keeps it constant. Default 0.
-    pub anneal_updates: u64,
+    /// Anneal the learning rate linearly to 0 over this many updates (calls of `learn`):
+    /// a count, `0` to keep it constant, or `"auto"` for the run's own length (the host's
+    /// planned number of updates, [`wm_core::PolicyContext::planned_updates`]; resuming a run
+    /// with a larger `run.total_steps` stretches what is left of the schedule). Default 0.
+    pub anneal_updates: Anneal,
     /// Adam epsilon. Default 1e-5.
     pub adam_eps: f64,
     /// Discount. Default 0.99 (the paper's text says 0.95, its code 0.99).
@@ -83,7 +145,7 @@ impl PpoConfig {
     pub fn latent() -> Self {
         PpoConfig {
             learning_rate: 1e-4,
-            anneal_updates: 0,
+            anneal_updates: Anneal::Updates(0),
             adam_eps: 1e-5,
             gamma: 0.99,
             gae_lambda: 0.95,

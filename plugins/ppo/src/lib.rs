@@ -159,6 +159,9 @@ pub struct Ppo {
     adam: Adam,
     rng: ChaCha8Rng,
     updates: u64,
+    /// The learning rate reaches 0 after this many updates (0: constant); `None` for
+    /// `"auto"` without the host's plan, an error at the first `learn` (acting needs none).
+    anneal_updates: Option<u64>,
     return_stat: RunningStat,
     /// Discounted returns per env column, for reward normalisation (empty until the first update).
     running_returns: Vec<f64>,
@@ -172,6 +175,7 @@ impl Ppo {
     /// A learner of `kind` for `context`'s spaces, initialised from `context.seed`.
     pub fn new(kind: Kind, cfg: PpoConfig, context: &PolicyContext) -> Result<Self> {
         cfg.validate()?;
+        let anneal_updates = cfg.anneal_updates.updates(context.planned_updates).ok();
         let head = Head::new(&context.action_space)?;
         let input_shape = context.input_space.shape();
         if matches!(
@@ -236,6 +240,7 @@ impl Ppo {
             adam,
             rng: ChaCha8Rng::seed_from_u64(context.seed ^ 0x5050_4f5f_4d42),
             updates: 0,
+            anneal_updates,
             return_stat: RunningStat {
                 mean: 0.0,
                 var: 1.0,
@@ -321,12 +326,16 @@ impl Ppo {
         Ok(shape[..lead].iter().product())
     }
 
-    fn learning_rate(&self) -> f64 {
-        if self.cfg.anneal_updates == 0 {
-            return self.cfg.learning_rate;
+    fn learning_rate(&self) -> Result<f64> {
+        let anneal = match self.anneal_updates {
+            Some(n) => n,
+            None => self.cfg.anneal_updates.updates(None)?,
+        };
+        if anneal == 0 {
+            return Ok(self.cfg.learning_rate);
         }
-        let frac = 1.0 - (self.updates as f64 / self.cfg.anneal_updates as f64);
-        self.cfg.learning_rate * frac.max(0.0)
+        let frac = 1.0 - (self.updates as f64 / anneal as f64);
+        Ok(self.cfg.learning_rate * frac.max(0.0))
     }
 
     /// Rewards scaled by the running standard deviation of the discounted return.
@@ -478,6 +487,8 @@ impl Policy for Ppo {
 
     fn learn(&mut self, batch: &TensorDict) -> Result<Metrics> {
         let cfg = self.cfg.clone();
+        // This update's learning rate; first, so a missing schedule changes no state.
+        let lr = self.learning_rate()?;
         // ---- the rollout ---------------------------------------------------------------
         let rshape = batch.get(rollout::REWARDS)?.shape().to_vec();
         let [t_len, n] = <[usize; 2]>::try_from(rshape.clone())
@@ -562,7 +573,6 @@ impl Policy for Ppo {
         );
 
         // ---- epochs of minibatch updates ------------------------------------------------
-        let lr = self.learning_rate();
         let mb = total.div_ceil(cfg.num_minibatches).max(1);
         let dev = &Device::Cpu;
         let (mut pg_l, mut v_l, mut ent_l, mut kl_l, mut clip_l, mut norm_l) =

@@ -1,4 +1,5 @@
 use super::*;
+use crate::config::Anneal;
 use wm_core::{DType, Tensor, check};
 
 fn ctx(input: Space, action: Space) -> PolicyContext {
@@ -6,6 +7,7 @@ fn ctx(input: Space, action: Space) -> PolicyContext {
         input_space: input,
         action_space: action,
         seed: 7,
+        planned_updates: None,
     }
 }
 
@@ -540,4 +542,60 @@ fn unclipped_value_loss_sees_the_whole_error() {
     let (_, c1, _) = losses(&clipped, &z, &z, &z, &far, &z, &ret).unwrap();
     let (_, u1, _) = losses(&cfg, &z, &z, &z, &far, &z, &ret).unwrap();
     assert!(s(&c1) > s(&u1), "clipping keeps the loss of the clipped value");
+}
+
+/// `anneal_updates`: a count or "auto" (the host's planned updates) in TOML and JSON, the
+/// learning rate falling linearly to 0 at the last planned update, and "auto" without a
+/// plan refused at the first update (before any state changes) but fine for acting.
+#[test]
+fn anneal_schedule_follows_the_planned_updates() {
+    let parse = |v: serde_json::Value| serde_json::from_value::<PpoConfig>(serde_json::json!({ "anneal_updates": v }));
+    let cfg = parse("auto".into()).unwrap();
+    assert_eq!(cfg.anneal_updates, Anneal::Auto);
+    let cfg = parse(7.into()).unwrap();
+    assert_eq!(cfg.anneal_updates, Anneal::Updates(7));
+    let json = serde_json::to_value(PpoConfig {
+        anneal_updates: Anneal::Auto,
+        ..PpoConfig::latent()
+    })
+    .unwrap();
+    assert_eq!(json["anneal_updates"], "auto");
+    let back: PpoConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(back.anneal_updates, Anneal::Auto);
+    let bad = parse("sometimes".into()).unwrap_err();
+    assert!(bad.to_string().contains("\"auto\""), "{bad}");
+    assert!(parse((-3).into()).is_err());
+
+    let make = |planned| {
+        let cfg = PpoConfig {
+            learning_rate: 1e-3,
+            anneal_updates: Anneal::Auto,
+            num_minibatches: 1,
+            update_epochs: 1,
+            ..PpoConfig::latent()
+        };
+        let context = PolicyContext {
+            planned_updates: planned,
+            ..ctx(vector(1), Space::uniform_box(&[1], DType::F32, -1.0, 1.0))
+        };
+        Ppo::new(Kind::Latent, cfg, &context).unwrap()
+    };
+    let mut p = make(Some(4));
+    let mut lrs = Vec::new();
+    for i in 0..5 {
+        let batch = bandit_rollout(&mut p, i, 4, 2);
+        lrs.push(p.learn(&batch).unwrap()["learning_rate"]);
+    }
+    let want = [1e-3, 0.75e-3, 0.5e-3, 0.25e-3, 0.0];
+    for (got, want) in lrs.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{lrs:?}");
+    }
+
+    let mut p = make(None);
+    let x = Tensor::from_f32(&[1, 1], vec![1.0]).unwrap();
+    p.act(x.view(), ActMode::Deterministic).unwrap();
+    let batch = bandit_rollout(&mut p, 0, 4, 2);
+    let err = p.learn(&batch).unwrap_err().to_string();
+    assert!(err.contains("anneal_updates") && err.contains("planned"), "{err}");
+    assert_eq!(p.updates, 0);
 }

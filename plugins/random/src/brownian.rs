@@ -210,6 +210,7 @@ mod tests {
                 input_space,
                 action_space,
                 seed: 0,
+                planned_updates: None,
             };
             let report = check_policy("brownian", &ctx, &mut || make(&Json::Null, &ctx));
             assert!(report.passed(), "{report}");
@@ -222,6 +223,7 @@ mod tests {
             input_space: Space::uniform_box(&[1], wm_core::DType::F32, 0.0, 1.0),
             action_space: Space::box_per_element(&[3], wm_core::DType::F32, vec![-1.0, 0.0, 0.0], vec![1.0; 3]),
             seed: 0,
+            planned_updates: None,
         };
         let mut p = make(&Json::Null, &ctx).unwrap();
         let x = Tensor::zeros(wm_core::DType::F32, &[2, 1]);

@@ -221,6 +221,7 @@ mod tests {
                 input_space,
                 action_space,
                 seed: 0,
+                planned_updates: None,
             };
             let report = check_policy("random", &ctx, &mut || make(&Json::Null, &ctx));
             assert!(report.passed(), "{report}");
@@ -234,6 +235,7 @@ mod tests {
             input_space,
             action_space,
             seed: 0,
+            planned_updates: None,
         });
         p.samples_seen = 7;
         let dir = tempfile::tempdir().unwrap();
