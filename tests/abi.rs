@@ -25,6 +25,7 @@ fn header_layout_matches_rust() {
         ("wmrun_env_vtable.destroy", offset_of!(WmEnvVTable, destroy)),
         ("wmrun_policy_vtable size", size_of::<WmPolicyVTable>()),
         ("wmrun_policy_vtable.destroy", offset_of!(WmPolicyVTable, destroy)),
+        ("wmrun_policy_vtable.export_weights", offset_of!(WmPolicyVTable, export)),
         ("wmrun_world_model_vtable size", size_of::<WmWorldModelVTable>()),
         (
             "wmrun_world_model_vtable.destroy",
@@ -33,6 +34,10 @@ fn header_layout_matches_rust() {
         (
             "wmrun_world_model_vtable.evaluate",
             offset_of!(WmWorldModelVTable, evaluate),
+        ),
+        (
+            "wmrun_world_model_vtable.export_weights",
+            offset_of!(WmWorldModelVTable, export),
         ),
         ("wmrun_plugin_desc size", size_of::<WmPluginDesc>()),
         ("wmrun_plugin_desc.kind", offset_of!(WmPluginDesc, kind)),

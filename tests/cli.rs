@@ -597,3 +597,140 @@ fn eval_writes_json_and_refuses_training_seeds() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("training episode") && err.contains(&first), "{err}");
 }
+
+/// `wmrun plot`: two seeds of one config and a third run become a chart with two lines (the
+/// seeds as one, by their common name); the per-run curve is drawn too; a file that is
+/// neither .png nor .svg is a usage error and a directory without metrics a runtime one.
+#[test]
+fn plot_draws_runs_side_by_side() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = format!("run.out_dir={:?}", dir.path().to_str().unwrap());
+    let train = |name: &str, seed: &str, extra: &[&str]| {
+        let name = format!("run.name={name:?}");
+        let mut a = vec![
+            "--env",
+            "reach",
+            "--policy",
+            "random",
+            "--seed",
+            seed,
+            "--set",
+            "run.total_steps=1024",
+            "--set",
+            "run.progress=false",
+            "--set",
+            &out_dir,
+            "--set",
+            &name,
+        ];
+        a.extend_from_slice(extra);
+        common::run_ok(&a);
+    };
+    train("a-s0", "0", &[]);
+    train("a-s1", "1", &[]);
+    train("b", "0", &["--set", "run.num_envs=2"]);
+    let runs = ["a-s0", "a-s1", "b"].map(|r| dir.path().join(r).to_str().unwrap().to_string());
+    for r in &runs {
+        let png = std::fs::read(std::path::Path::new(r).join("curve.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let svg = std::fs::read_to_string(std::path::Path::new(r).join("curve.svg")).unwrap();
+        assert!(
+            svg.contains("env steps") && svg.contains("episode return"),
+            "axis labels missing"
+        );
+    }
+    let out = dir.path().join("cmp.png");
+    let mut args = vec!["plot".to_string()];
+    args.extend(runs.iter().cloned());
+    args.extend(["--out".into(), out.to_str().unwrap().into()]);
+    let stdout = common::run_ok(&args);
+    assert!(stdout.contains("2 lines: a (2 seeds), b"), "{stdout}");
+    let png = std::fs::read(&out).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    let svg_out = dir.path().join("cmp.svg");
+    args.pop();
+    args.push(svg_out.to_str().unwrap().into());
+    common::run_ok(&args);
+    let svg = std::fs::read_to_string(&svg_out).unwrap();
+    for text in ["env frames", "wall time (minutes)", "a (2 seeds)", "evaluation"] {
+        assert!(svg.contains(text), "{text} missing from the chart");
+    }
+    let bad = wmrun().args(["plot", &runs[0], "--out", "x.jpg"]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains(".svg or .png"));
+    let missing = wmrun()
+        .args(["plot", dir.path().to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(missing.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("metrics.jsonl"));
+}
+
+/// `wmrun export`: the files it promises, an existing OUT refused and kept unless
+/// `--overwrite`, and a policy that cannot be exported an error that leaves nothing behind.
+#[test]
+fn export_writes_the_agent_and_refuses_to_clobber() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = format!("run.out_dir={:?}", dir.path().to_str().unwrap());
+    let train = |policy: &str| {
+        let name = format!("run.name={policy:?}");
+        common::run_ok(&[
+            "--env",
+            "reach",
+            "--policy",
+            policy,
+            "--set",
+            "run.total_steps=512",
+            "--set",
+            "run.progress=false",
+            "--set",
+            &out_dir,
+            "--set",
+            &name,
+        ]);
+        dir.path().join(policy).to_str().unwrap().to_string()
+    };
+    let run = train("ppo-latent");
+    let out = dir.path().join("exported");
+    let out_s = out.to_str().unwrap();
+    let stdout = common::run_ok(&["export", &run, out_s, "--trace-steps", "20"]);
+    assert!(stdout.contains("policy.safetensors"), "{stdout}");
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("agent.json")).unwrap()).unwrap();
+    assert_eq!(spec["format"], "wmrun-agent-v1");
+    assert_eq!(spec["policy"]["name"], "ppo-latent");
+    assert!(spec["world_model"].is_null());
+    for f in ["policy.safetensors", "trace.safetensors"] {
+        let bytes = std::fs::read(out.join(f)).unwrap();
+        // safetensors: an 8-byte header length, then the JSON header with its metadata.
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap();
+        assert!(header.contains("__metadata__"), "{f}: {header}");
+    }
+    let before = std::fs::read(out.join("policy.safetensors")).unwrap();
+    let again = wmrun().args(["export", &run, out_s]).output().unwrap();
+    assert_eq!(again.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--overwrite"));
+    assert_eq!(std::fs::read(out.join("policy.safetensors")).unwrap(), before);
+    common::run_ok(&["export", &run, out_s, "--overwrite"]);
+    assert!(
+        !out.join("trace.safetensors").exists(),
+        "--overwrite replaces the whole export"
+    );
+
+    let random = train("random");
+    let none = dir.path().join("none");
+    let res = wmrun()
+        .args(["export", &random, none.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(res.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&res.stderr).contains("cannot be exported"));
+    assert!(!none.exists());
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary export directories left behind");
+}

@@ -80,4 +80,15 @@ pub trait Policy: Send {
     /// Restores what [`Policy::save`] wrote; a file of another shape or a corrupt one is an
     /// error that leaves the policy unchanged.
     fn load(&mut self, path: &Path) -> Result<()>;
+
+    /// Writes what acting needs and nothing else, for use outside wmrun: a weights-only
+    /// safetensors file whose metadata header (`__metadata__`) says how to use them (at least
+    /// `format`, and `architecture` as JSON). See `docs/EXPORT.md`. The default says the
+    /// policy cannot be exported.
+    fn export(&self, path: &Path) -> Result<()> {
+        let _ = path;
+        Err(crate::Error::Unsupported(
+            "this policy cannot be exported (it does not implement Policy::export)".into(),
+        ))
+    }
 }

@@ -222,6 +222,16 @@ pub trait WorldModel: Send {
     /// Loads what [`WorldModel::save`] wrote; a wrong-shaped or corrupt file is an error that
     /// leaves the model unchanged.
     fn load(&mut self, path: &Path) -> Result<()>;
+
+    /// Writes what acting needs (encoding and the recurrent step, no optimiser) as a
+    /// weights-only safetensors file whose metadata header says how to use it, as
+    /// [`crate::Policy::export`]. The default says the model cannot be exported.
+    fn export(&self, path: &Path) -> Result<()> {
+        let _ = path;
+        Err(crate::Error::Unsupported(
+            "this world model cannot be exported (it does not implement WorldModel::export)".into(),
+        ))
+    }
 }
 
 #[cfg(test)]

@@ -116,7 +116,7 @@ typedef struct wmrun_env_vtable {
     void (*destroy)(void *inst);
 } wmrun_env_vtable;
 
-/* Policy functions. learn, save and load may be NULL. */
+/* Policy functions. learn, save, load and export may be NULL. */
 typedef struct wmrun_policy_vtable {
     size_t struct_size;
     int32_t (*spec)(void *inst, const wmrun_sink *out, const wmrun_sink *err);
@@ -129,9 +129,12 @@ typedef struct wmrun_policy_vtable {
     int32_t (*save)(void *inst, wmrun_bytes path, const wmrun_sink *err);
     int32_t (*load)(void *inst, wmrun_bytes path, const wmrun_sink *err);
     void (*destroy)(void *inst);
+    /* A weights-only safetensors export for use outside wmrun (docs/EXPORT.md). Added after
+       ABI 1 was first released: a table without it is shorter (struct_size says so). */
+    int32_t (*export_weights)(void *inst, wmrun_bytes path, const wmrun_sink *err);
 } wmrun_policy_vtable;
 
-/* World-model functions. decode, sample, train, save, load and evaluate may be NULL. */
+/* World-model functions. decode, sample, train, save, load, evaluate and export may be NULL. */
 typedef struct wmrun_world_model_vtable {
     size_t struct_size;
     int32_t (*spec)(void *inst, const wmrun_sink *out, const wmrun_sink *err);
@@ -152,12 +155,14 @@ typedef struct wmrun_world_model_vtable {
                       const wmrun_tensor_sink *out, const wmrun_sink *err);
     int32_t (*train)(void *inst, const wmrun_named_tensor *batch, size_t n, const wmrun_sink *metrics,
                      const wmrun_sink *err);
-        int32_t (*save)(void *inst, wmrun_bytes path, const wmrun_sink *err);
+    int32_t (*save)(void *inst, wmrun_bytes path, const wmrun_sink *err);
     int32_t (*load)(void *inst, wmrun_bytes path, const wmrun_sink *err);
     void (*destroy)(void *inst);
     /* Like train without updating anything: held-out metrics JSON (may be NULL). */
     int32_t (*evaluate)(void *inst, const wmrun_named_tensor *batch, size_t n, const wmrun_sink *metrics,
                         const wmrun_sink *err);
+    /* A weights-only safetensors export (docs/EXPORT.md); may be NULL, and absent in older tables. */
+    int32_t (*export_weights)(void *inst, wmrun_bytes path, const wmrun_sink *err);
 } wmrun_world_model_vtable;
 
 /* One plugin of a library. */

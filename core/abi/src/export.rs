@@ -213,6 +213,10 @@ unsafe extern "C" fn policy_load(inst: *mut c_void, path: WmBytes, err: *const W
     unsafe { call(inst, err, |p: &mut PolicyObj| p.load(&path_arg(path)?)) }
 }
 
+unsafe extern "C" fn policy_export(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32 {
+    unsafe { call(inst, err, |p: &mut PolicyObj| p.export(&path_arg(path)?)) }
+}
+
 unsafe extern "C" fn policy_destroy(inst: *mut c_void) {
     unsafe { destroy::<PolicyObj>(inst) }
 }
@@ -225,6 +229,7 @@ static POLICY_VTABLE: WmPolicyVTable = WmPolicyVTable {
     save: Some(policy_save),
     load: Some(policy_load),
     destroy: Some(policy_destroy),
+    export: Some(policy_export),
 };
 
 // ---- world model ------------------------------------------------------------------------
@@ -349,6 +354,10 @@ unsafe extern "C" fn wm_train(
     }
 }
 
+unsafe extern "C" fn wm_export(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32 {
+    unsafe { call(inst, err, |w: &mut WmObj| w.export(&path_arg(path)?)) }
+}
+
 unsafe extern "C" fn wm_evaluate(
     inst: *mut c_void,
     batch: *const WmNamedTensor,
@@ -389,6 +398,7 @@ static WM_VTABLE: WmWorldModelVTable = WmWorldModelVTable {
     load: Some(wm_load),
     destroy: Some(wm_destroy),
     evaluate: Some(wm_evaluate),
+    export: Some(wm_export),
 };
 
 // ---- descriptors ------------------------------------------------------------------------

@@ -194,6 +194,9 @@ pub struct WmPolicyVTable {
     pub load: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
     /// Frees the instance.
     pub destroy: Option<unsafe extern "C" fn(inst: *mut c_void)>,
+    /// Writes a weights-only export to a path (UTF-8; `Policy::export`). Added after the
+    /// first release of ABI 1: a plugin built before it has a shorter table, read as null.
+    pub export: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
 }
 
 /// World-model functions. Outputs go through `out` under the names documented per function.
@@ -285,6 +288,9 @@ pub struct WmWorldModelVTable {
             err: *const WmSink,
         ) -> i32,
     >,
+    /// Writes a weights-only export to a path (`WorldModel::export`); null in tables built
+    /// before it existed.
+    pub export: Option<unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32>,
 }
 
 /// One plugin of a library.

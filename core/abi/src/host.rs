@@ -557,6 +557,15 @@ impl Policy for DynPolicy {
         let inst = self.inst;
         self.call(|err| unsafe { f(inst, WmBytes::from_slice(&p), err) })
     }
+
+    fn export(&self, path: &Path) -> Result<()> {
+        let f = self.vt.export.ok_or_else(|| unsupported(&self.name, "export"))?;
+        let p = path_bytes(path)?;
+        if let Some(m) = &self.poisoned {
+            return Err(Error::Poisoned(m.clone()));
+        }
+        ffi_call(|err| unsafe { f(self.inst, WmBytes::from_slice(&p), err) })
+    }
 }
 
 impl Drop for DynPolicy {
@@ -694,6 +703,15 @@ impl WorldModel for DynWorldModel {
         let p = path_bytes(path)?;
         let inst = self.inst;
         self.call(|err| unsafe { f(inst, WmBytes::from_slice(&p), err) })
+    }
+
+    fn export(&self, path: &Path) -> Result<()> {
+        let f = self.vt.export.ok_or_else(|| unsupported(&self.name, "export"))?;
+        let p = path_bytes(path)?;
+        if let Some(m) = &self.poisoned {
+            return Err(Error::Poisoned(m.clone()));
+        }
+        ffi_call(|err| unsafe { f(self.inst, WmBytes::from_slice(&p), err) })
     }
 }
 

@@ -10,10 +10,11 @@
 pub mod bench;
 pub mod collect;
 pub mod config;
-pub mod curve;
 pub mod dream;
 pub mod eval;
+pub mod export;
 pub mod pictures;
+pub mod plot;
 pub mod presets;
 pub mod registry;
 pub(crate) mod rollout;

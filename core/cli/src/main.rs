@@ -50,6 +50,43 @@ enum Command {
     Serve(wmrun::serve::ServeArgs),
     /// Collect rollouts for a learner (`wmrun train` with `run.workers.count > 0`) over zenoh.
     Worker(wmrun::workers::WorkerArgs),
+    /// Draw runs side by side: training and evaluation return over env frames and wall time.
+    Plot(PlotArgs),
+    /// Write a trained agent as safetensors and JSON for use outside wmrun (docs/EXPORT.md).
+    Export(ExportArgs),
+}
+
+/// `wmrun export RUN OUT`.
+#[derive(Args, Debug)]
+struct ExportArgs {
+    /// The run directory.
+    run: PathBuf,
+    /// The directory to write (agent.json, policy.safetensors, world_model.safetensors).
+    out: PathBuf,
+    /// Which checkpoint: `latest`, `best`, or a directory name under checkpoints/.
+    #[arg(long, default_value = "latest")]
+    checkpoint: String,
+    /// Also record this many steps of the agent (observations and actions) as
+    /// trace.safetensors, to check another implementation against.
+    #[arg(long, default_value_t = 0)]
+    trace_steps: usize,
+    /// Seed of the trace's first episode (default: the first of `wmrun eval`'s range).
+    #[arg(long, default_value_t = wmrun::eval::DEFAULT_SEED)]
+    trace_seed: u64,
+    /// Replace OUT if it exists.
+    #[arg(long)]
+    overwrite: bool,
+}
+
+/// `wmrun plot RUN... --out FILE`.
+#[derive(Args, Debug)]
+struct PlotArgs {
+    /// Run directories (runs whose configs differ only in the seed are drawn as a mean and band).
+    #[arg(required = true, value_name = "RUN")]
+    runs: Vec<PathBuf>,
+    /// The chart to write: `.png` or `.svg`.
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -311,19 +348,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 progress: true,
             };
             let start = std::time::Instant::now();
-            let ckpt = match a.checkpoint.as_str() {
-                "latest" => wmrun::train::latest_checkpoint(&a.run)?,
-                name => {
-                    let p = a.run.join("checkpoints").join(name);
-                    if !p.join("policy.ckpt").exists() {
-                        return Err(Error::config(
-                            "--checkpoint",
-                            format!("{} holds no checkpoint (policy.ckpt)", p.display()),
-                        ));
-                    }
-                    p
-                }
-            };
+            let ckpt = wmrun::export::checkpoint_dir(&a.run, &a.checkpoint)?;
             let r = wmrun::eval::eval_checkpoint(&registry()?, &a.run, &ckpt, &opts)?;
             println!("{} [{:.1} s]", r.summary(), start.elapsed().as_secs_f64());
             let json = a.json.clone().unwrap_or_else(|| a.run.join("eval.json"));
@@ -364,6 +389,33 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Some(Command::Check(a)) => check(&cli.plugins, a),
         Some(Command::Serve(a)) => wmrun::serve::serve(&registry()?, a),
         Some(Command::Worker(a)) => wmrun::workers::worker(&registry()?, a),
+        Some(Command::Export(a)) => {
+            let ckpt = wmrun::export::checkpoint_dir(&a.run, &a.checkpoint)?;
+            let opts = wmrun::export::ExportOptions {
+                trace_steps: a.trace_steps,
+                trace_seed: a.trace_seed,
+                overwrite: a.overwrite,
+            };
+            let s = wmrun::export::export(&registry()?, &a.run, &ckpt, &a.out, &opts)?;
+            println!(
+                "exported {} ({}) into {}: {}",
+                a.run.display(),
+                ckpt.display(),
+                s.out,
+                s.files.join(", ")
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Plot(a)) => {
+            let labels = wmrun::plot::compare(&a.runs, &a.out)?;
+            println!(
+                "wrote {} ({} lines: {})",
+                a.out.display(),
+                labels.len(),
+                labels.join(", ")
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Config(a)) => {
             let overrides = a.overrides();
             let mut config = RunConfig::load(a.config.as_deref(), &overrides)?;

@@ -34,7 +34,7 @@
 //! checkpoint; metrics lines written after that checkpoint are dropped on resume.
 
 use crate::config::{RunConfig, RunSection};
-use crate::curve;
+use crate::plot;
 use crate::registry::Registry;
 use crate::rollout::{RealData, Rollout, collect};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -951,6 +951,19 @@ fn truncate_metrics(path: &Path, iteration: u64) -> Result<()> {
     wm_core::write_atomic(path, out.as_bytes())
 }
 
+/// Redraws `curve.svg` and `curve.png`. A chart that cannot be drawn (no font for its
+/// labels) is reported once and training goes on: the curve is a view of metrics.jsonl.
+fn draw_curves(dir: &Path, title: &str, history: &[(u64, f64)], smooth: usize) {
+    static WARNED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    let drawn = plot::curve(&dir.join("curve.svg"), title, history, smooth)
+        .and_then(|_| plot::curve(&dir.join("curve.png"), title, history, smooth));
+    if let Err(e) = drawn
+        && !WARNED.swap(true, std::sync::atomic::Ordering::Relaxed)
+    {
+        eprintln!("warning: no learning curve drawn ({e}); metrics.jsonl has every number");
+    }
+}
+
 fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<PathBuf>) -> Result<TrainSummary> {
     let n = config.run.num_envs;
     let dir = Path::new(&config.run.out_dir).join(config.run_name());
@@ -1274,11 +1287,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
                 .map_err(|e| Error::Io(format!("cannot write TensorBoard events: {e}")))?;
         }
         let title = format!("{} / {}: episode return", spec.id, config.policy.name);
-        wm_core::write_atomic(
-            &dir.join("curve.svg"),
-            curve::svg(&title, &history, run.return_window.min(20)).as_bytes(),
-        )?;
-        curve::raster(&history, run.return_window.min(20)).save_png(&dir.join("curve.png"))?;
+        draw_curves(&dir, &title, &history, run.return_window.min(20));
         if (run.checkpoint_every > 0 && (iteration as usize).is_multiple_of(run.checkpoint_every))
             || iteration == iterations
         {

@@ -37,6 +37,7 @@
 mod adam;
 mod conv;
 mod direct;
+pub mod export;
 mod gemm;
 mod linear;
 mod lstm;

@@ -1,6 +1,6 @@
 //! Every hyperparameter of both learners, in one place (TOML section `[policy]`).
 //!
-//! The defaults are the paper's public code (see `shared/GUIDE.md` section 1): 10 epochs of
+//! The defaults are the paper's public code: 10 epochs of
 //! 12 minibatches, clip 0.1, GAE lambda 0.95, gamma 0.99, learning rate 1e-4, Adam eps 1e-5,
 //! gradient-norm clip 10, no entropy bonus, normalised advantages. `ppo-latent` and
 //! `ppo-pixels` share them; only the network differs.

@@ -731,6 +731,75 @@ impl Policy for Ppo {
         wm_core::write_atomic(path, &bytes)
     }
 
+    /// The actor (and, for `ppo-pixels`, its convolutional trunk; a Gaussian head's learned
+    /// log standard deviation is the actor's `actor.log_std`) and the input statistics, with the architecture that
+    /// says how to apply them (docs/EXPORT.md); no critic, no optimiser state.
+    fn export(&self, path: &Path) -> Result<()> {
+        let keep = |name: &str| name.starts_with("actor.") || name.starts_with("conv.") || name.starts_with("trunk.");
+        let mut tensors: Vec<(String, CTensor)> = self
+            .params
+            .vars
+            .iter()
+            .filter(|(n, _)| keep(n))
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .collect();
+        let dev = &Device::Cpu;
+        let normalization = match &self.input_stat {
+            Some(stat) => {
+                let d = stat.mean.len();
+                let mean: Vec<f32> = stat.mean.iter().map(|&m| m as f32).collect();
+                let scale: Vec<f32> = stat.var.iter().map(|v| (1.0 / (v + 1e-8).sqrt()) as f32).collect();
+                tensors.push(("input.mean".into(), CTensor::from_vec(mean, d, dev).map_err(ce)?));
+                tensors.push(("input.scale".into(), CTensor::from_vec(scale, d, dev).map_err(ce)?));
+                serde_json::json!({"mean": "input.mean", "scale": "input.scale", "clip": INPUT_CLIP})
+            }
+            None => Json::Null,
+        };
+        let layers = |prefix: &str, n: usize| -> Vec<String> { (0..n).map(|i| format!("{prefix}.{i}")).collect() };
+        let (trunk, actor) = match &self.net {
+            Net::Mlp { .. } => (Json::Null, {
+                let mut l = layers("actor", self.cfg.hidden.len());
+                l.push("actor.out".into());
+                l
+            }),
+            Net::Cnn { .. } => (
+                serde_json::json!({
+                    "convolutions": layers("conv", self.cfg.conv_channels.len()),
+                    "strides": self.cfg.conv_strides,
+                    "layers": layers("trunk", self.cfg.hidden.len()),
+                }),
+                vec!["actor.out".to_string()],
+            ),
+        };
+        let head = match &self.head {
+            dist::Head::Gaussian { shape, squash } => serde_json::json!({
+                "type": "gaussian",
+                "shape": shape,
+                "squash": squash,
+                "log_std": "actor.log_std",
+            }),
+            dist::Head::Categorical { sizes, starts, shape } => serde_json::json!({
+                "type": "categorical",
+                "sizes": sizes,
+                "starts": starts,
+                "shape": shape,
+            }),
+        };
+        let architecture = serde_json::json!({
+            "kind": self.kind.name(),
+            "input_space": self.spec.input_space,
+            "action_space": self.spec.action_space,
+            "input_normalization": normalization,
+            "trunk": trunk,
+            "actor": actor,
+            "activation": self.cfg.activation,
+            "head": head,
+        });
+        let bytes = wm_nn::export::safetensors_bytes(&tensors, self.kind.name(), &architecture.to_string())
+            .map_err(|e| Error::other(format!("cannot export {}: {e}", self.kind.name())))?;
+        wm_core::write_atomic(path, &bytes)
+    }
+
     fn load(&mut self, path: &Path) -> Result<()> {
         let bytes =
             std::fs::read(path).map_err(|e| Error::Io(format!("cannot read checkpoint {}: {e}", path.display())))?;

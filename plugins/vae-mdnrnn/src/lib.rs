@@ -1,7 +1,7 @@
 //! # vae-mdnrnn
 //!
-//! The World Models world model (Ha & Schmidhuber 2018), as the paper in `shared/paper.txt`
-//! uses it, on candle:
+//! The World Models world model (Ha & Schmidhuber 2018), as the paper (*Increasing Data
+//! Efficiency of Driving Agent By World Model*) uses it, on candle:
 //!
 //! - **V**: a convolutional VAE over `u8 [H, W, C]` frames (H = W, e.g. 64 or 96; C = 3 for
 //!   RGB, 1 for grayscale, or stacked frames): encoder 32-64-128-256 channels, kernel 4,
@@ -507,6 +507,52 @@ impl WorldModel for VaeMdnRnn {
 
     fn evaluate(&mut self, batch: &TensorDict) -> Result<Metrics> {
         self.run(batch, false)
+    }
+
+    /// The encoder (to the posterior mean), the LSTM and the mixture head, with the
+    /// architecture and the exact step the host takes with them (docs/EXPORT.md); no
+    /// decoder, no optimiser state.
+    fn export(&self, path: &Path) -> Result<()> {
+        let keep = |name: &str| {
+            (name.starts_with("vae.enc") || name.starts_with("vae.mu.") || name.starts_with("rnn."))
+                && !name.starts_with("vae.dec")
+        };
+        let tensors: Vec<(String, CTensor)> = self
+            .params
+            .iter()
+            .filter(|(n, _)| keep(n))
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .collect();
+        let action_encoding = match &self.action_space {
+            Space::Discrete { n, start } => serde_json::json!({"type": "one_hot", "n": n, "start": start}),
+            _ => serde_json::json!({"type": "raw", "width": self.action_width}),
+        };
+        let architecture = serde_json::json!({
+            "observation_space": self.obs_space,
+            "action_space": self.action_space,
+            "frame": {
+                "shape": self.frame_shape(),
+                "channels_first": self.channels_first,
+                "scale": 1.0 / 255.0,
+            },
+            "encoder": {
+                "convolutions": ["vae.enc0", "vae.enc1", "vae.enc2", "vae.enc3"],
+                "kernel": 4,
+                "stride": 2,
+                "activation": "relu",
+                "mean": "vae.mu",
+            },
+            "latent_dim": self.cfg.latent_dim,
+            "hidden": self.cfg.hidden,
+            "lstm": {"w_ih": "rnn.lstm.w_ih", "w_hh": "rnn.lstm.w_hh", "bias": "rnn.lstm.bias", "gates": "ifgo"},
+            "action_encoding": action_encoding,
+            "head": {"layer": "rnn.head", "mixtures": self.cfg.mixtures},
+            "features": self.cfg.features,
+            "state": ["h", "c", "previous_action"],
+        });
+        let bytes = wm_nn::export::safetensors_bytes(&tensors, "vae-mdnrnn", &architecture.to_string())
+            .map_err(|e| Error::other(format!("cannot export vae-mdnrnn: {e}")))?;
+        wm_core::write_atomic(path, &bytes)
     }
 
     fn save(&self, path: &Path) -> Result<()> {

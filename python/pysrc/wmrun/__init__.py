@@ -12,6 +12,9 @@ config keys (``gymnasium.make("wmrun/Reach-v0", max_steps=50)``), or use
 ``WmrunEnv("reach", max_steps=50)`` directly. The native env does its own time limit
 (``truncated``), so these ids add no ``TimeLimit`` wrapper. The GIL is released while the
 native code runs.
+
+``wmrun.load_agent(dir)`` loads an agent that ``wmrun export RUN dir`` wrote and acts with
+it in numpy (``wmrun.agent``; docs/EXPORT.md).
 """
 
 import json
@@ -22,7 +25,9 @@ from gymnasium import spaces
 
 from . import _native
 
-__all__ = ["WmrunEnv", "IDS", "plugins", "resolve_config"]
+from .agent import Agent, load_agent
+
+__all__ = ["WmrunEnv", "IDS", "plugins", "resolve_config", "Agent", "load_agent"]
 
 _DTYPES = {"u8": np.uint8, "f32": np.float32, "i64": np.int64}
 
