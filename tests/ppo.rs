@@ -92,8 +92,9 @@ fn ppo_latent_learns_reach() {
 /// and input normalisation, the early end of stalled training episodes) on carracing's cheap
 /// vector observations: 40,960 decisions (164k frames) must drive a good part of the track
 /// on 10 held-out tracks. Random driving scores about -50 and cannot pass 300; this
-/// configuration (the recipe with the small, faster-learning `[64]` trunk at lr 3e-4, as
-/// vector observations need no precise line) measured 592 on these 10 tracks (release build,
+/// configuration (the recipe with the small, faster-learning `[64]` trunk at a constant lr
+/// 3e-4, as vector observations need no precise line; the default's annealing over a run of
+/// 20 updates halves its mean rate) measured 592 on these 10 tracks (release build,
 /// 2026-12-18).
 #[test]
 fn ppo_latent_learns_to_drive_carracing_from_vector_observations() {
@@ -114,6 +115,8 @@ fn ppo_latent_learns_to_drive_carracing_from_vector_observations() {
             "policy.hidden=[64]",
             "--set",
             "policy.learning_rate=0.0003",
+            "--set",
+            "policy.anneal_updates=0",
             "--set",
             "run.eval_every=0",
             "--set",
