@@ -151,13 +151,26 @@ fn the_same_seed_gives_the_same_run_and_another_seed_another() {
 
 #[test]
 fn config_errors_name_the_key_and_exit_2() {
+    let cwd = tempfile::tempdir().unwrap();
     let out = wmrun()
+        .current_dir(cwd.path())
         .args(["--env", "reach", "--policy", "random", "--set", "env.goal_radus=0.3"])
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("env.goal_radus") && err.contains("unknown field"), "{err}");
+    // A run that fails at set-up leaves no (empty) run directory behind.
+    let out = wmrun()
+        .current_dir(cwd.path())
+        .args(["--env", "reech", "--policy", "random"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        !cwd.path().join("runs/reech-random-s0").exists(),
+        "a failed run left its directory behind"
+    );
 
     let out = wmrun()
         .args(["--env", "reach", "--policy", "random", "--set", "run.num_envs=\"four\""])

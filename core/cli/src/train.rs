@@ -967,8 +967,6 @@ fn draw_curves(dir: &Path, title: &str, history: &[(u64, f64)], smooth: usize) {
 fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<PathBuf>) -> Result<TrainSummary> {
     let n = config.run.num_envs;
     let dir = Path::new(&config.run.out_dir).join(config.run_name());
-    std::fs::create_dir_all(&dir)
-        .map_err(|e| Error::Io(format!("cannot create run directory {}: {e}", dir.display())))?;
     let saved = match &resume_from {
         Some(c) => Some(read_trainer_state(c)?),
         None => None,
@@ -1000,6 +998,10 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         (Some(v), spec)
     };
     let mut agent = make_agent(registry, &mut config, &spec)?;
+    // Only now, with the envs and the agent made, so a config that fails leaves no empty
+    // run directory behind.
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| Error::Io(format!("cannot create run directory {}: {e}", dir.display())))?;
     let setup_start = Instant::now();
     if saved.is_none() {
         if let Some(wm) = &mut agent.world_model {
