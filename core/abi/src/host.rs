@@ -373,6 +373,26 @@ fn read_spec<T: serde::de::DeserializeOwned>(
     parse_json(&out, what, plugin)
 }
 
+/// A table entry that writes the instance to a path (`save`, `export`): it reads the instance
+/// only, so a poisoned one is refused up front and a failure does not poison it.
+type PathFn = unsafe extern "C" fn(inst: *mut c_void, path: WmBytes, err: *const WmSink) -> i32;
+
+fn write_to_path(
+    name: &str,
+    poisoned: Option<&str>,
+    inst: *mut c_void,
+    f: Option<PathFn>,
+    what: &str,
+    path: &Path,
+) -> Result<()> {
+    let f = f.ok_or_else(|| unsupported(name, what))?;
+    let p = path_bytes(path)?;
+    if let Some(m) = poisoned {
+        return Err(Error::Poisoned(m.to_string()));
+    }
+    ffi_call(|err| unsafe { f(inst, WmBytes::from_slice(&p), err) })
+}
+
 fn unsupported(name: &str, what: &str) -> Error {
     Error::Unsupported(format!("plugin `{name}` does not implement {what}"))
 }
@@ -543,12 +563,14 @@ impl Policy for DynPolicy {
     }
 
     fn save(&self, path: &Path) -> Result<()> {
-        let f = self.vt.save.ok_or_else(|| unsupported(&self.name, "save"))?;
-        let p = path_bytes(path)?;
-        if let Some(m) = &self.poisoned {
-            return Err(Error::Poisoned(m.clone()));
-        }
-        ffi_call(|err| unsafe { f(self.inst, WmBytes::from_slice(&p), err) })
+        write_to_path(
+            &self.name,
+            self.poisoned.as_deref(),
+            self.inst,
+            self.vt.save,
+            "save",
+            path,
+        )
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
@@ -559,12 +581,14 @@ impl Policy for DynPolicy {
     }
 
     fn export(&self, path: &Path) -> Result<()> {
-        let f = self.vt.export.ok_or_else(|| unsupported(&self.name, "export"))?;
-        let p = path_bytes(path)?;
-        if let Some(m) = &self.poisoned {
-            return Err(Error::Poisoned(m.clone()));
-        }
-        ffi_call(|err| unsafe { f(self.inst, WmBytes::from_slice(&p), err) })
+        write_to_path(
+            &self.name,
+            self.poisoned.as_deref(),
+            self.inst,
+            self.vt.export,
+            "export",
+            path,
+        )
     }
 }
 
@@ -690,12 +714,14 @@ impl WorldModel for DynWorldModel {
     }
 
     fn save(&self, path: &Path) -> Result<()> {
-        let f = self.vt.save.ok_or_else(|| unsupported(&self.name, "save"))?;
-        let p = path_bytes(path)?;
-        if let Some(m) = &self.poisoned {
-            return Err(Error::Poisoned(m.clone()));
-        }
-        ffi_call(|err| unsafe { f(self.inst, WmBytes::from_slice(&p), err) })
+        write_to_path(
+            &self.name,
+            self.poisoned.as_deref(),
+            self.inst,
+            self.vt.save,
+            "save",
+            path,
+        )
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
@@ -706,12 +732,14 @@ impl WorldModel for DynWorldModel {
     }
 
     fn export(&self, path: &Path) -> Result<()> {
-        let f = self.vt.export.ok_or_else(|| unsupported(&self.name, "export"))?;
-        let p = path_bytes(path)?;
-        if let Some(m) = &self.poisoned {
-            return Err(Error::Poisoned(m.clone()));
-        }
-        ffi_call(|err| unsafe { f(self.inst, WmBytes::from_slice(&p), err) })
+        write_to_path(
+            &self.name,
+            self.poisoned.as_deref(),
+            self.inst,
+            self.vt.export,
+            "export",
+            path,
+        )
     }
 }
 

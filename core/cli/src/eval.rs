@@ -247,6 +247,35 @@ fn trained_steps(ckpt: &Path) -> u64 {
         .unwrap_or(0)
 }
 
+/// The config a run was trained with (`run_dir/config.toml`).
+pub fn run_config(run_dir: &Path) -> Result<RunConfig> {
+    let cfg_path = run_dir.join("config.toml");
+    if !cfg_path.exists() {
+        return Err(Error::Io(format!(
+            "{} has no config.toml: is it a run directory made by `wmrun train`?",
+            run_dir.display()
+        )));
+    }
+    RunConfig::load(Some(&cfg_path), &Overrides::default())
+}
+
+/// The agent of checkpoint `ckpt` for a run's `config`: returns the config as trained (for
+/// making its envs again), the config with every plugin resolved, the env's spec, and the
+/// agent with the checkpoint loaded.
+pub fn agent_of(
+    registry: &Registry,
+    mut config: RunConfig,
+    ckpt: &Path,
+) -> Result<(RunConfig, RunConfig, EnvSpec, Agent)> {
+    let envs_config = config.clone();
+    let probe = make_envs(registry, &mut config, 1)?;
+    let spec = probe[0].spec();
+    drop(probe);
+    let mut agent = make_agent(registry, &mut config, &spec)?;
+    agent.load(ckpt)?;
+    Ok((envs_config, config, spec, agent))
+}
+
 /// Evaluates the agent stored in `run_dir` (its latest checkpoint).
 pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<EvalReport> {
     let ckpt = crate::train::latest_checkpoint(run_dir)?;
@@ -258,14 +287,7 @@ pub fn eval_checkpoint(registry: &Registry, run_dir: &Path, ckpt: &Path, opts: &
     if opts.episodes == 0 {
         return Err(Error::config("--episodes", "must be at least 1"));
     }
-    let cfg_path = run_dir.join("config.toml");
-    if !cfg_path.exists() {
-        return Err(Error::Io(format!(
-            "{} has no config.toml: is it a run directory made by `wmrun train`?",
-            run_dir.display()
-        )));
-    }
-    let mut config = RunConfig::load(Some(&cfg_path), &Overrides::default())?;
+    let config = run_config(run_dir)?;
     let training = training_seeds(&config, ckpt);
     let end = opts
         .seed
@@ -281,12 +303,7 @@ pub fn eval_checkpoint(registry: &Registry, run_dir: &Path, ckpt: &Path, opts: &
             ),
         ));
     }
-    let envs_config = config.clone();
-    let probe = make_envs(registry, &mut config, 1)?;
-    let spec = probe[0].spec();
-    drop(probe);
-    let mut agent = make_agent(registry, &mut config, &spec)?;
-    agent.load(ckpt)?;
+    let (envs_config, _, spec, mut agent) = agent_of(registry, config, ckpt)?;
     let (returns, lengths) = play(registry, &envs_config, &mut agent, opts)?;
     let threshold = spec.metadata.get("reward_threshold").and_then(|t| t.as_f64());
     Ok(EvalReport {

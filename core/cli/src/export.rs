@@ -14,9 +14,9 @@
 //! The export is written into a temporary directory beside `OUT` and renamed into place, so
 //! an existing `OUT` is never half replaced: it is refused unless `--overwrite`.
 
-use crate::config::{Overrides, RunConfig};
+use crate::config::RunConfig;
 use crate::registry::Registry;
-use crate::train::{Agent, make_agent, make_envs};
+use crate::train::{Agent, make_envs};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use wm_core::{ActMode, DType, Error, Result, Tensor, VecEnv};
@@ -73,26 +73,14 @@ pub fn export(
     out: &Path,
     opts: &ExportOptions,
 ) -> Result<ExportSummary> {
-    let cfg_path = run_dir.join("config.toml");
-    if !cfg_path.exists() {
-        return Err(Error::Io(format!(
-            "{} has no config.toml: is it a run directory made by `wmrun train`?",
-            run_dir.display()
-        )));
-    }
+    let config = crate::eval::run_config(run_dir)?;
     if out.exists() && !opts.overwrite {
         return Err(Error::Io(format!(
             "{} already exists: export somewhere else, or replace it with --overwrite",
             out.display()
         )));
     }
-    let mut config = RunConfig::load(Some(&cfg_path), &Overrides::default())?;
-    let envs_config = config.clone();
-    let probe = make_envs(registry, &mut config, 1)?;
-    let spec = probe[0].spec();
-    drop(probe);
-    let mut agent = make_agent(registry, &mut config, &spec)?;
-    agent.load(ckpt)?;
+    let (envs_config, config, spec, mut agent) = crate::eval::agent_of(registry, config, ckpt)?;
 
     let parent = out
         .parent()
