@@ -85,6 +85,12 @@ fn train_then_eval_writes_a_complete_run_directory() {
         "run.name=\"t\"",
         "--set",
         "env.discrete=true",
+        "--set",
+        "run.eval_every=8",
+        "--set",
+        "run.eval_episodes=2",
+        "--set",
+        "run.eval_record=true",
     ]);
     assert!(out.contains("16 iterations, 2048 env steps"), "{out}");
     let run = dir.path().join("t");
@@ -101,7 +107,7 @@ fn train_then_eval_writes_a_complete_run_directory() {
     );
     let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
     assert_eq!(latest, "iter-00000016");
-    for f in ["policy.ckpt", "world_model.ckpt", "trainer.json"] {
+    for f in ["policy.safetensors", "world_model.safetensors", "trainer.json"] {
         assert!(run.join("checkpoints").join(&latest).join(f).exists(), "{f}");
     }
     assert!(run.join("tensorboard").read_dir().unwrap().next().is_some());
@@ -116,6 +122,22 @@ fn train_then_eval_writes_a_complete_run_directory() {
     ]);
     assert!(out.contains("3 episodes, return"), "{out}");
     assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+    // Each evaluation during training recorded its first episode.
+    for k in [8, 16] {
+        let f = run.join("eval").join(format!("iter-{k:08}.gif"));
+        assert!(std::fs::read(&f).unwrap().starts_with(b"GIF89a"), "{f:?}");
+    }
+    // A run whose files have the names of an earlier wmrun (`.ckpt`) still loads.
+    let ckpt = run.join("checkpoints").join(&latest);
+    for (new, old) in [
+        ("policy.safetensors", "policy.ckpt"),
+        ("world_model.safetensors", "world_model.ckpt"),
+    ] {
+        std::fs::rename(ckpt.join(new), ckpt.join(old)).unwrap();
+    }
+    let again = run_ok(&["eval", run.to_str().unwrap(), "--episodes", "3"]);
+    // (The policy is `random`, so what this shows is that the old names load, not the scores.)
+    assert!(again.contains("3 episodes, return"), "{again}");
 }
 
 #[test]
@@ -314,10 +336,10 @@ fn collect_then_train_wm_writes_checkpoint_metrics_and_pictures() {
             .starts_with(b"\x89PNG")
     );
     assert!(std::fs::read(run.join("dream.gif")).unwrap().starts_with(b"GIF89a"));
-    assert!(run.join("world_model.ckpt").exists());
+    assert!(run.join("world_model.safetensors").exists());
 
     // The trained model as an env: `dream:reach` passes the conformance suite, render included.
-    let ckpt = format!("checkpoint={:?}", run.join("world_model.ckpt").to_str().unwrap());
+    let ckpt = format!("checkpoint={:?}", run.join("world_model.safetensors").to_str().unwrap());
     let out = run_ok(&[
         "check",
         "dream:reach",
@@ -493,25 +515,25 @@ fn train_wm_resume_continues_the_saved_run() {
     assert_eq!(log(&a), after);
 
     // A corrupt checkpoint is a clear error and every file stays as it was.
-    std::fs::write(a.join("world_model.ckpt"), b"not a checkpoint").unwrap();
+    std::fs::write(a.join("world_model.safetensors"), b"not a checkpoint").unwrap();
     let kept = files(&a);
     let out = train(&a, "6", true);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains(a.join("world_model.ckpt").to_str().unwrap())
+        err.contains(a.join("world_model.safetensors").to_str().unwrap())
             && err.contains("not a readable safetensors checkpoint"),
         "{err}"
     );
     assert!(files(&a) == kept, "files changed by a failed resume");
     // So is a missing one (rather than going on from a fresh model).
-    std::fs::remove_file(a.join("world_model.ckpt")).unwrap();
+    std::fs::remove_file(a.join("world_model.safetensors")).unwrap();
     let kept = files(&a);
     let out = train(&a, "6", true);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("cannot resume") && err.contains("world_model.ckpt"),
+        err.contains("cannot resume") && err.contains("world_model.safetensors"),
         "{err}"
     );
     assert!(files(&a) == kept, "files changed by a failed resume");

@@ -47,7 +47,7 @@ fn highway_grayscale_trains_through_ppo_latent_with_a_world_model() {
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(config.contains("vae-mdnrnn"), "{config}");
     for f in [
-        "pretrain/world_model.ckpt",
+        "pretrain/world_model.safetensors",
         "pretrain/reconstructions.png",
         "metrics.jsonl",
     ] {

@@ -9,6 +9,10 @@
 //! into an array of the action space's dtype (a Python `int` for `Discrete`). The GIL is
 //! released while the native env runs (`reset`, `step`, `render`), so native envs stepped from
 //! several Python threads run in parallel.
+//!
+//! A [`NativeVecEnv`] is `N` of them in one [`VecEnv`] on worker threads (`SAME_STEP`
+//! autoreset), which the package wraps as a `gymnasium.vector.VectorEnv`: one call from
+//! Python steps every env, with the GIL released.
 
 #![warn(missing_docs)]
 
@@ -17,6 +21,7 @@ use pyo3::exceptions::{PyNotImplementedError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use std::sync::Mutex;
 use wm_core::plugin::Factory;
+use wm_core::vec_env::VecEnv;
 use wm_core::{DType, Env, EnvGuard, EnvSpec, Error, Info, Json, Space, StaticPlugin, Tensor};
 
 /// The native env plugins this module offers.
@@ -221,6 +226,143 @@ impl NativeEnv {
     }
 }
 
+struct VecInner {
+    envs: VecEnv,
+}
+
+/// `N` copies of a native wmrun env stepped together by [`VecEnv`] on `threads` threads,
+/// with gymnasium's `SAME_STEP` autoreset (the `wmrun` package wraps it as a
+/// `gymnasium.vector.VectorEnv`). The GIL is released while the envs step.
+#[pyclass(module = "wmrun._native")]
+pub struct NativeVecEnv {
+    inner: Mutex<VecInner>,
+    spec: EnvSpec,
+    num_envs: usize,
+    ascontiguousarray: Py<PyAny>,
+}
+
+impl NativeVecEnv {
+    fn lock(&self) -> std::sync::MutexGuard<'_, VecInner> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// The `(observation, reward, terminated, truncated, final observation, infos)` of one
+/// vector step, as numpy arrays (and the infos as one JSON list).
+type VecStepOut<'py> = (
+    Bound<'py, PyAny>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<bool>>,
+    Bound<'py, PyArray1<bool>>,
+    Option<Bound<'py, PyAny>>,
+    String,
+);
+
+#[pymethods]
+impl NativeVecEnv {
+    /// Makes `num_envs` copies of the native env plugin `name` (config as a JSON object, or
+    /// `None` for the defaults), stepped on `threads` threads.
+    #[new]
+    #[pyo3(signature = (name, num_envs, threads, config_json=None))]
+    fn new(py: Python<'_>, name: &str, num_envs: usize, threads: usize, config_json: Option<&str>) -> PyResult<Self> {
+        if num_envs == 0 {
+            return Err(PyValueError::new_err("num_envs must be at least 1"));
+        }
+        let plugin = env_plugin(name)?;
+        let config = parse_json(config_json, "config")?;
+        let Factory::Env(make) = plugin.factory else {
+            unreachable!("env_plugin keeps env plugins only")
+        };
+        let envs = py
+            .detach(|| {
+                let envs = (0..num_envs)
+                    .map(|_| make(&config))
+                    .collect::<wm_core::Result<Vec<_>>>()?;
+                VecEnv::new(envs, threads.clamp(1, num_envs))
+            })
+            .map_err(py_error)?;
+        let spec = envs.spec().clone();
+        Ok(NativeVecEnv {
+            inner: Mutex::new(VecInner { envs }),
+            spec,
+            num_envs,
+            ascontiguousarray: py.import("numpy")?.getattr("ascontiguousarray")?.unbind(),
+        })
+    }
+
+    /// The spec of one env (spaces, render size, time limit, determinism) as JSON.
+    fn spec_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.spec).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// Resets every env (env `i` with seed `seed + i`, or unseeded); returns the
+    /// observations `[N, ...]`.
+    #[pyo3(signature = (seed=None))]
+    fn reset<'py>(&self, py: Python<'py>, seed: Option<u64>) -> PyResult<Bound<'py, PyAny>> {
+        let mut guard = self.lock();
+        let inner = &mut *guard;
+        py.detach(|| inner.envs.reset(seed).map(|_| ())).map_err(py_error)?;
+        to_numpy(py, inner.envs.observations())
+    }
+
+    /// Steps every env with its row of `actions` (`[N, ...]`); an env whose episode ends is
+    /// reset in the same call. Returns `(observations, rewards, terminated, truncated,
+    /// final observations, infos)`: the final observations are `None` when no env ended, and
+    /// otherwise valid in the rows of the envs that ended; the infos are a JSON list of each env's info (its last step's where it ended).
+    fn step<'py>(&self, py: Python<'py>, actions: &Bound<'py, PyAny>) -> PyResult<VecStepOut<'py>> {
+        let space = &self.spec.action_space;
+        let n = self.num_envs;
+        let shape: Vec<usize> = std::iter::once(n).chain(space.shape()).collect();
+        let total = n * space.numel();
+        let a = self.ascontiguousarray.bind(py);
+        let actions = match space.dtype() {
+            DType::I64 => Tensor::from_i64(&shape, read_array(a, actions, "int64", total)?),
+            DType::F32 => Tensor::from_f32(&shape, read_array(a, actions, "float32", total)?),
+            DType::U8 => Tensor::from_u8(&shape, read_array(a, actions, "uint8", total)?),
+        }
+        .map_err(py_error)?;
+        let mut guard = self.lock();
+        let inner = &mut *guard;
+        let step = py.detach(|| inner.envs.step(actions.view())).map_err(py_error)?;
+        let any_done = (0..n).any(|i| step.done(i));
+        let fin = if any_done {
+            Some(to_numpy(py, inner.envs.final_observations())?)
+        } else {
+            None
+        };
+        let infos = serde_json::to_string(&step.infos).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        Ok((
+            to_numpy(py, inner.envs.observations())?,
+            PyArray1::from_vec(py, step.rewards),
+            PyArray1::from_vec(py, step.terminated),
+            PyArray1::from_vec(py, step.truncated),
+            fin,
+            infos,
+        ))
+    }
+
+    /// The current frame of env `i`, a `uint8` array `(h, w, 3)`.
+    fn render<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyAny>> {
+        if self.spec.render_size.is_none() {
+            return Err(PyNotImplementedError::new_err(format!(
+                "env `{}` does not render",
+                self.spec.id
+            )));
+        }
+        let mut guard = self.lock();
+        let inner = &mut *guard;
+        let frame = py.detach(|| inner.envs.render(i)).map_err(py_error)?;
+        to_numpy(py, &frame)
+    }
+
+    /// Releases the envs and their threads; calling it twice is fine.
+    fn close(&self, py: Python<'_>) -> PyResult<()> {
+        let mut guard = self.lock();
+        let inner = &mut *guard;
+        py.detach(|| inner.envs.close()).map_err(py_error)
+    }
+}
+
 /// The native env plugins: `(name, version, description)` for each.
 #[pyfunction]
 fn plugins() -> Vec<(&'static str, &'static str, &'static str)> {
@@ -246,6 +388,7 @@ fn resolve_config(name: &str, config_json: Option<&str>) -> PyResult<String> {
 #[pyo3(name = "_native")]
 fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeEnv>()?;
+    m.add_class::<NativeVecEnv>()?;
     m.add_function(wrap_pyfunction!(plugins, m)?)?;
     m.add_function(wrap_pyfunction!(resolve_config, m)?)?;
     Ok(())

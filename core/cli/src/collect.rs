@@ -118,7 +118,7 @@ pub fn collect(registry: &Registry, opts: &CollectOptions) -> Result<CollectSumm
         env: opts.env.clone(),
     };
     if let Some(first) = wm_core::dataset::chunk_paths(&opts.out)?.first() {
-        let (h, _) = wm_core::dataset::read_chunk(first)?;
+        let h = wm_core::dataset::read_header(first)?;
         if h.observation_space != header.observation_space || h.action_space != header.action_space {
             return Err(Error::other(format!(
                 "{} holds data of other spaces (env `{}`); collect into a new directory",

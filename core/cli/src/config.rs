@@ -91,6 +91,10 @@ pub struct RunSection {
     /// Seed of the first evaluation episode during training (episode i: `eval_seed + i`),
     /// apart from training seeds and from `wmrun eval`'s default range. Default 2,000,000.
     pub eval_seed: u64,
+    /// Record the first episode of each evaluation during training as an animated GIF,
+    /// `<run>/eval/iter-NNNNNNNN.gif`, to watch the agent improve (the env must render).
+    /// Default false (the carracing presets set it).
+    pub eval_record: bool,
     /// Write TensorBoard event files into `<run>/tensorboard`. Default true.
     pub tensorboard: bool,
     /// Rollout workers in other processes or on other machines (`[run.workers]`).
@@ -172,6 +176,7 @@ impl Default for RunSection {
             eval_every: 0,
             eval_episodes: 20,
             eval_seed: 2_000_000,
+            eval_record: false,
             tensorboard: true,
             workers: WorkersSection::default(),
         }

@@ -285,10 +285,10 @@ pub fn checkpoint_dir(run_dir: &Path, name: &str) -> Result<PathBuf> {
         return crate::train::latest_checkpoint(run_dir);
     }
     let p = run_dir.join("checkpoints").join(name);
-    if !p.join("policy.ckpt").exists() {
+    if !crate::files::existing(&p, crate::files::POLICY).exists() {
         return Err(Error::config(
             "--checkpoint",
-            format!("{} holds no checkpoint (policy.ckpt)", p.display()),
+            format!("{} holds no checkpoint ({})", p.display(), crate::files::POLICY),
         ));
     }
     Ok(p)

@@ -13,6 +13,7 @@ pub mod config;
 pub mod dream;
 pub mod eval;
 pub mod export;
+pub mod files;
 pub mod pictures;
 pub mod plot;
 pub mod presets;

@@ -54,6 +54,8 @@ enum Command {
     Plot(PlotArgs),
     /// Write a trained agent as safetensors and JSON for use outside wmrun (docs/EXPORT.md).
     Export(ExportArgs),
+    /// Rewrite a dataset's chunks of the first format (`.wmd`) as safetensors chunks.
+    UpgradeDataset(UpgradeDatasetArgs),
 }
 
 /// `wmrun export RUN OUT`.
@@ -76,6 +78,14 @@ struct ExportArgs {
     /// Replace OUT if it exists.
     #[arg(long)]
     overwrite: bool,
+}
+
+/// `wmrun upgrade-dataset DIR`.
+#[derive(Args, Debug)]
+struct UpgradeDatasetArgs {
+    /// The dataset directory (from `wmrun collect`, or a run's `pretrain/data`).
+    #[arg(value_name = "DIR")]
+    dir: PathBuf,
 }
 
 /// `wmrun plot RUN... --out FILE`.
@@ -404,6 +414,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 s.out,
                 s.files.join(", ")
             );
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::UpgradeDataset(a)) => {
+            let n = wm_core::dataset::upgrade(&a.dir)?;
+            println!("{}: {n} chunks rewritten as safetensors", a.dir.display());
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Plot(a)) => {

@@ -187,18 +187,18 @@ impl Agent {
     /// Saves the policy (and world model) into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::Io(format!("cannot create {}: {e}", dir.display())))?;
-        self.policy.save(&dir.join("policy.ckpt"))?;
+        self.policy.save(&dir.join(crate::files::POLICY))?;
         if let Some(wm) = &self.world_model {
-            wm.save(&dir.join("world_model.ckpt"))?;
+            wm.save(&dir.join(crate::files::WORLD_MODEL))?;
         }
         Ok(())
     }
 
     /// Loads the policy (and world model) from `dir`.
     pub fn load(&mut self, dir: &Path) -> Result<()> {
-        self.policy.load(&dir.join("policy.ckpt"))?;
+        self.policy.load(&crate::files::existing(dir, crate::files::POLICY))?;
         if let Some(wm) = &mut self.world_model {
-            wm.load(&dir.join("world_model.ckpt"))?;
+            wm.load(&crate::files::existing(dir, crate::files::WORLD_MODEL))?;
         }
         Ok(())
     }
@@ -509,7 +509,7 @@ fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> Result<PathB
     let run = &config.run;
     let wm = config.world_model.as_ref().expect("called with a world model");
     let out = dir.join("pretrain");
-    let ckpt = out.join("world_model.ckpt");
+    let ckpt = crate::files::existing(&out, crate::files::WORLD_MODEL);
     let source = serde_json::json!({
         "env": config.env.name,
         "env_config": config.env.config,
@@ -576,7 +576,7 @@ fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> Result<PathB
     let resume = out.join("train_wm_state.json").exists() && ckpt.exists();
     if !resume {
         // What an attempt killed before its first epoch left behind.
-        for f in ["world_model.ckpt", "train_wm_state.json", "train_wm.jsonl"] {
+        for f in crate::files::names(crate::files::WORLD_MODEL).chain(["train_wm_state.json", "train_wm.jsonl"]) {
             let _ = std::fs::remove_file(out.join(f));
         }
     }
@@ -997,6 +997,15 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         let spec: EnvSpec = v.spec().clone();
         (Some(v), spec)
     };
+    if config.run.eval_record && config.run.eval_every > 0 && spec.render_size.is_none() {
+        return Err(Error::config(
+            "run.eval_record",
+            format!(
+                "env `{}` does not render, so its evaluations cannot be recorded; set it to false",
+                spec.id
+            ),
+        ));
+    }
     let mut agent = make_agent(registry, &mut config, &spec)?;
     // Only now, with the envs and the agent made, so a config that fails leaves no empty
     // run directory behind.
@@ -1209,10 +1218,19 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             run.eval_every > 0 && ((iteration as usize).is_multiple_of(run.eval_every) || iteration == iterations);
         if eval_now {
             let eval_start = Instant::now();
+            let record = run
+                .eval_record
+                .then(|| dir.join("eval").join(format!("iter-{iteration:08}.gif")));
+            if let Some(gif) = &record {
+                let parent = gif.parent().expect("a file in eval/");
+                std::fs::create_dir_all(parent)
+                    .map_err(|e| Error::Io(format!("cannot create {}: {e}", parent.display())))?;
+            }
             let opts = crate::eval::EvalOptions {
                 episodes: run.eval_episodes,
                 seed: run.eval_seed,
                 progress: false,
+                record,
                 ..Default::default()
             };
             bar.set_message(format!("evaluating on {} tracks", run.eval_episodes));

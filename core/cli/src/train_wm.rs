@@ -120,8 +120,8 @@ fn mean_metrics(all: &[Metrics]) -> Metrics {
 /// Trains as `opts` says.
 pub fn train_wm(registry: &Registry, opts: &TrainWmOptions) -> Result<TrainWmSummary> {
     if !opts.resume
-        && let Some(f) = ["world_model.ckpt", "train_wm_state.json", "train_wm.jsonl"]
-            .iter()
+        && let Some(f) = crate::files::names(crate::files::WORLD_MODEL)
+            .chain(["train_wm_state.json", "train_wm.jsonl"])
             .map(|f| opts.out.join(f))
             .find(|p| p.exists())
     {
@@ -165,7 +165,7 @@ pub fn train_wm(registry: &Registry, opts: &TrainWmOptions) -> Result<TrainWmSum
         .make_world_model(&cfg, &ctx)
         .map_err(|e| e.in_section("world_model"))?;
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::Io(format!("cannot create {}: {e}", opts.out.display())))?;
-    let ckpt = opts.out.join("world_model.ckpt");
+    let ckpt = crate::files::existing(&opts.out, crate::files::WORLD_MODEL);
     let state_path = opts.out.join("train_wm_state.json");
     let mut state = State {
         phase: sequences::PHASE_REPRESENTATION,

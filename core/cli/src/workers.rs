@@ -132,22 +132,22 @@ impl Remote {
             Error::Io(format!("cannot {what} {}: {e}", p.display()))
         };
         std::fs::create_dir_all(&self.dir).map_err(|e| io("create", &self.dir, e))?;
-        let policy_path = self.dir.join("policy.ckpt");
+        let policy_path = self.dir.join(crate::files::POLICY);
         agent.policy.save(&policy_path)?;
         let mut files = vec![(
-            "policy.ckpt".to_string(),
+            crate::files::POLICY.to_string(),
             std::fs::read(&policy_path).map_err(|e| io("read", &policy_path, e))?,
         )];
         if let Some(wm) = &agent.world_model {
             if self.world_model.is_none() {
-                let p = self.dir.join("world_model.ckpt");
+                let p = self.dir.join(crate::files::WORLD_MODEL);
                 wm.save(&p)?;
                 self.world_model_version += 1;
                 let bytes = std::fs::read(&p).map_err(|e| io("read", &p, e))?;
                 self.world_model = Some((self.world_model_version, bytes));
             }
             if let Some((_, bytes)) = &self.world_model {
-                files.push(("world_model.ckpt".to_string(), bytes.clone()));
+                files.push((crate::files::WORLD_MODEL.to_string(), bytes.clone()));
             }
         }
         self.learner.publish(Weights {
@@ -346,17 +346,20 @@ pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
             wm_core::write_atomic(&scratch.join(name), bytes)?;
         }
         let has = |n: &str| w.files.iter().any(|(f, _)| f == n);
-        if !has("policy.ckpt") {
-            return Err(Error::other("the learner's weights have no policy.ckpt"));
+        if !has(crate::files::POLICY) {
+            return Err(Error::other(format!(
+                "the learner's weights have no {}",
+                crate::files::POLICY
+            )));
         }
         agent
             .policy
-            .load(&scratch.join("policy.ckpt"))
+            .load(&scratch.join(crate::files::POLICY))
             .map_err(|e| Error::other(format!("the learner's policy weights do not load: {e}")))?;
         if let Some(wm) = &mut agent.world_model
-            && has("world_model.ckpt")
+            && has(crate::files::WORLD_MODEL)
         {
-            wm.load(&scratch.join("world_model.ckpt"))
+            wm.load(&scratch.join(crate::files::WORLD_MODEL))
                 .map_err(|e| Error::other(format!("the learner's world-model weights do not load: {e}")))?;
             have_wm = Some(w.world_model_version);
         }

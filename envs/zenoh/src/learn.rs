@@ -34,7 +34,7 @@ use zenoh::sample::SampleKind;
 /// Magic bytes of every learner message.
 pub const MAGIC: [u8; 4] = *b"WMRL";
 /// Version of the learner messages; a message of another version is refused, naming both.
-pub const VERSION: u16 = 1;
+pub const VERSION: u16 = 2;
 /// Largest learner message accepted (a rollout of pixel observations is large).
 pub const MAX_MESSAGE_BYTES: usize = 1 << 30;
 
@@ -946,8 +946,8 @@ mod tests {
                 frames: true,
                 latents: false,
                 files: vec![
-                    ("policy.ckpt".into(), vec![1, 2, 3]),
-                    ("world_model.ckpt".into(), vec![]),
+                    ("policy.safetensors".into(), vec![1, 2, 3]),
+                    ("world_model.safetensors".into(), vec![]),
                 ],
             }),
             Msg::NotYet { version: 4 },
