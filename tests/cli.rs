@@ -127,6 +127,26 @@ fn train_then_eval_writes_a_complete_run_directory() {
         let f = run.join("eval").join(format!("iter-{k:08}.gif"));
         assert!(std::fs::read(&f).unwrap().starts_with(b"GIF89a"), "{f:?}");
     }
+    // ... and logged it to TensorBoard, which plays it.
+    let events = run
+        .join("tensorboard")
+        .read_dir()
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let gifs: Vec<_> = wm_tensorboard::read_events(&events)
+        .unwrap()
+        .into_iter()
+        .flat_map(|e| e.images)
+        .filter(|(tag, ..)| tag == "eval/episode")
+        .collect();
+    assert_eq!(gifs.len(), 2);
+    assert!(
+        gifs.iter()
+            .all(|(_, h, w, bytes)| *h > 0 && *w > 0 && bytes.starts_with(b"GIF89a"))
+    );
     // A run whose files have the names of an earlier wmrun (`.ckpt`) still loads.
     let ckpt = run.join("checkpoints").join(&latest);
     for (new, old) in [

@@ -92,7 +92,8 @@ pub struct RunSection {
     /// apart from training seeds and from `wmrun eval`'s default range. Default 2,000,000.
     pub eval_seed: u64,
     /// Record the first episode of each evaluation during training as an animated GIF,
-    /// `<run>/eval/iter-NNNNNNNN.gif`, to watch the agent improve (the env must render).
+    /// `<run>/eval/iter-NNNNNNNN.gif`, also logged to TensorBoard (`eval/episode`, played in its
+    /// image dashboard), to watch the agent improve (the env must render).
     /// Default false (the carracing presets set it).
     pub eval_record: bool,
     /// Write TensorBoard event files into `<run>/tensorboard`. Default true.

@@ -1214,6 +1214,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
 
         // ---- 5. evaluation on held-out tracks (its time is not training time) ------------------
         let mut eval_metrics = Metrics::new();
+        let mut eval_gif = None;
         let eval_now =
             run.eval_every > 0 && ((iteration as usize).is_multiple_of(run.eval_every) || iteration == iterations);
         if eval_now {
@@ -1226,6 +1227,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
                 std::fs::create_dir_all(parent)
                     .map_err(|e| Error::Io(format!("cannot create {}: {e}", parent.display())))?;
             }
+            eval_gif.clone_from(&record);
             let opts = crate::eval::EvalOptions {
                 episodes: run.eval_episodes,
                 seed: run.eval_seed,
@@ -1303,7 +1305,20 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
                 .map(|(k, v)| (k.as_str(), *v))
                 .collect();
             w.scalars(env_steps as i64, &v)
-                .and_then(|_| w.flush())
+                .map_err(|e| Error::Io(format!("cannot write TensorBoard events: {e}")))?;
+            // The evaluation's recorded episode, which TensorBoard's image dashboard plays.
+            if let Some(gif) = &eval_gif {
+                let bytes = std::fs::read(gif).map_err(|e| Error::Io(format!("cannot read {}: {e}", gif.display())))?;
+                if bytes.len() >= 10 {
+                    let (width, height) = (
+                        u16::from_le_bytes([bytes[6], bytes[7]]),
+                        u16::from_le_bytes([bytes[8], bytes[9]]),
+                    );
+                    w.image_gif("eval/episode", env_steps as i64, &bytes, height.into(), width.into())
+                        .map_err(|e| Error::Io(format!("cannot write TensorBoard events: {e}")))?;
+                }
+            }
+            w.flush()
                 .map_err(|e| Error::Io(format!("cannot write TensorBoard events: {e}")))?;
         }
         let title = format!("{} / {}: episode return", spec.id, config.policy.name);

@@ -163,10 +163,31 @@ impl EventWriter {
         width: u32,
         channels: u32,
     ) -> io::Result<()> {
-        let invalid = |msg: String| Err(io::Error::new(ErrorKind::InvalidInput, format!("image `{tag}`: {msg}")));
         if !png.starts_with(PNG_SIGNATURE) {
-            return invalid("the bytes are not a PNG (no PNG signature)".into());
+            return Err(io::Error::new(
+                ErrorKind::InvalidInput,
+                format!("image `{tag}`: the bytes are not a PNG (no PNG signature)"),
+            ));
         }
+        self.image(tag, step, png, height, width, channels)
+    }
+
+    /// Logs an animated GIF under `tag` at `step`, which TensorBoard's image dashboard plays
+    /// (an episode, say). `height` and `width` are its size; its frames are RGB. Errors
+    /// (`InvalidInput`) when `gif` is not a GIF or a size is 0 or does not fit an `int32`.
+    pub fn image_gif(&mut self, tag: &str, step: i64, gif: &[u8], height: u32, width: u32) -> io::Result<()> {
+        if !(gif.starts_with(b"GIF89a") || gif.starts_with(b"GIF87a")) {
+            return Err(io::Error::new(
+                ErrorKind::InvalidInput,
+                format!("image `{tag}`: the bytes are not a GIF (no GIF signature)"),
+            ));
+        }
+        self.image(tag, step, gif, height, width, 3)
+    }
+
+    /// Logs encoded image bytes (the `Summary.Image` message).
+    fn image(&mut self, tag: &str, step: i64, bytes: &[u8], height: u32, width: u32, channels: u32) -> io::Result<()> {
+        let invalid = |msg: String| Err(io::Error::new(ErrorKind::InvalidInput, format!("image `{tag}`: {msg}")));
         if height == 0 || width == 0 || height > i32::MAX as u32 || width > i32::MAX as u32 {
             return invalid(format!("size {height}x{width} is not between 1 and 2^31 - 1"));
         }
@@ -177,7 +198,7 @@ impl EventWriter {
         proto::varint_field(&mut image, 1, i64::from(height));
         proto::varint_field(&mut image, 2, i64::from(width));
         proto::varint_field(&mut image, 3, i64::from(channels));
-        proto::bytes_field(&mut image, 4, png);
+        proto::bytes_field(&mut image, 4, bytes);
         let mut value = Vec::new();
         proto::bytes_field(&mut value, 1, tag.as_bytes());
         proto::bytes_field(&mut value, 4, &image);
@@ -563,6 +584,19 @@ mod tests {
     }
 
     #[test]
+    fn gifs_are_logged_as_images() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = EventWriter::create(dir.path()).unwrap();
+        let gif = b"GIF89a and then frames".to_vec();
+        w.image_gif("eval/episode", 20, &gif, 96, 64).unwrap();
+        let path = w.path().to_path_buf();
+        drop(w);
+        let events = read_events(&path).unwrap();
+        assert_eq!(events[1].step, 20);
+        assert_eq!(events[1].images, vec![("eval/episode".into(), 96, 64, gif)]);
+    }
+
+    #[test]
     fn bad_images_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let mut w = EventWriter::create(dir.path()).unwrap();
@@ -570,6 +604,8 @@ mod tests {
         assert!(w.image_png("a", 0, b"GIF89a", 1, 1, 3).is_err());
         assert!(w.image_png("a", 0, &png, 0, 1, 3).is_err());
         assert!(w.image_png("a", 0, &png, 1, u32::MAX, 3).is_err());
+        assert!(w.image_gif("a", 0, &png, 1, 1).is_err());
+        assert!(w.image_gif("a", 0, b"GIF89a", 0, 1).is_err());
         let err = w.image_png("a", 0, &png, 1, 1, 5).unwrap_err();
         assert_eq!(err.kind(), ErrorKind::InvalidInput);
         assert!(err.to_string().contains("image `a`"), "{err}");
