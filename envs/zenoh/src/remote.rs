@@ -465,9 +465,16 @@ impl Env for RemoteEnv {
                     return Ok(info);
                 }
                 Err(e) if Self::lost_means_retry(&e) => self.lose(&Self::why(&e), "during reset"),
+                // A reset starts an episode, so no conforming simulator calls it stale.
                 Err(RequestError::Remote {
-                    code: ErrorCode::Stale, ..
-                }) => unreachable!("resets are never stale"),
+                    code: ErrorCode::Stale,
+                    message,
+                }) => {
+                    return Err(Error::other(format!(
+                        "simulator `{sim}` broke the protocol: it answered a reset with a stale-episode \
+                         error ({message}), which only a step can get; check the simulator's code"
+                    )));
+                }
                 Err(e) => return Err(e.into_error(&sim)),
             }
         }

@@ -427,3 +427,47 @@ fn a_simulator_of_another_protocol_version_is_refused_at_once() {
     assert!(e.contains("version 2") && e.contains("version 1"), "{e}");
     assert!(start.elapsed() < Duration::from_secs(10), "took {:?}", start.elapsed());
 }
+
+#[test]
+fn a_simulator_that_answers_a_reset_as_stale_is_an_error_not_a_crash() {
+    // A rogue simulator: a proper spec and open, then a stale-episode error for the reset,
+    // which a conforming simulator never sends (a reset starts the episode).
+    let fake = NetConfig {
+        listen: Some(vec![endpoint(17413)]),
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let spec = reach(serde_json::json!({})).spec();
+    let _q = fake
+        .declare_queryable("wmrun/rogue/*")
+        .callback(move |q| {
+            let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let m = protocol::decode(&bytes, Limits::default()).unwrap();
+            let body = match m.body {
+                Body::SpecRequest => Body::Spec(Box::new(protocol::SimInfo {
+                    protocol: protocol::VERSION,
+                    mode: Mode::Lockstep,
+                    rate_hz: None,
+                    topics: false,
+                    spec: spec.clone(),
+                })),
+                Body::Reset { .. } => Body::Error {
+                    code: ErrorCode::Stale,
+                    message: "stale".into(),
+                },
+                _ => Body::Ok,
+            };
+            let reply = protocol::encode(m.header.seq, m.header.agent, &body);
+            let _ = q.reply(q.key_expr().clone(), reply).wait();
+        })
+        .wait()
+        .unwrap();
+    let mut env = RemoteEnv::new(env_config("rogue", &[17413])).unwrap();
+    let mut obs = Tensor::zeros(wm_core::DType::F32, &[4]);
+    let e = env
+        .reset(Some(0), &Default::default(), obs.view_mut())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("rogue") && e.contains("stale") && e.contains("reset"), "{e}");
+}
