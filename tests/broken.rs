@@ -165,6 +165,21 @@ fn loader_errors_say_what_is_wrong() {
     let e = added[0].make_env(&Json::Null).err().unwrap().to_string();
     assert!(e.contains("has no `spec` function"), "{e}");
 
+    // Tables that lie about their layout are refused before a pointer is read from them.
+    let added = r
+        .load_library(&compile_c_plugin("tests/c/odd_sizes.c", dir.path()))
+        .unwrap();
+    let e = added[0].make_env(&Json::Null).err().unwrap().to_string();
+    assert!(
+        e.contains("half-pointer") && e.contains("malformed env table") && e.contains("not a whole number"),
+        "{e}"
+    );
+    let e = r
+        .load_library(&compile_c_plugin("tests/c/misaligned.c", dir.path()))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("malformed plugin table") && e.contains("multiple of"), "{e}");
+
     let e = r.load_library(&cdylib("wm_env_reach_cdylib")).unwrap_err().to_string();
     assert!(
         e.contains("duplicate env plugin name `reach`") && e.contains("built-in"),

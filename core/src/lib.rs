@@ -20,6 +20,7 @@ pub mod check;
 pub mod dataset;
 pub mod env;
 pub mod error;
+pub mod fence;
 pub mod plugin;
 pub mod policy;
 pub mod space;

@@ -53,20 +53,28 @@ unsafe impl Send for PluginHandle {}
 unsafe impl Sync for PluginHandle {}
 
 /// Reads a table whose first field is its size, zero-filling what an older plugin lacks.
-unsafe fn read_table<T: Copy>(ptr: *const c_void) -> Option<T> {
+/// A size smaller than that field, or not a whole number of fields (pointer-sized: a size
+/// field and function pointers), is refused before any pointer is read, naming the size.
+unsafe fn read_table<T: Copy>(ptr: *const c_void) -> std::result::Result<T, String> {
     if ptr.is_null() {
-        return None;
+        return Err("the table pointer is null".into());
+    }
+    let word = std::mem::size_of::<usize>();
+    if !(ptr as usize).is_multiple_of(std::mem::align_of::<usize>()) {
+        return Err(format!("the table at {ptr:p} is not aligned to {word} bytes"));
     }
     let size = unsafe { *(ptr as *const usize) };
-    if size < std::mem::size_of::<usize>() {
-        return None;
+    if size < word || !size.is_multiple_of(word) {
+        return Err(format!(
+            "its struct_size is {size}, not a whole number of {word}-byte fields"
+        ));
     }
     let mut out = std::mem::MaybeUninit::<T>::zeroed();
     let n = size.min(std::mem::size_of::<T>());
     unsafe {
         std::ptr::copy_nonoverlapping(ptr as *const u8, out.as_mut_ptr() as *mut u8, n);
         // Every field is a usize or an Option of a function pointer, for which zero is valid.
-        Some(out.assume_init())
+        Ok(out.assume_init())
     }
 }
 
@@ -123,9 +131,16 @@ pub fn load_library(path: &Path) -> Result<Vec<PluginHandle>> {
         )));
     }
     let min = std::mem::offset_of!(WmPluginDesc, vtable) + std::mem::size_of::<*const c_void>();
-    if library.num_plugins > 0 && (library.plugins.is_null() || library.plugin_desc_size < min) {
+    let align = std::mem::align_of::<WmPluginDesc>();
+    if library.num_plugins > 0
+        && (library.plugins.is_null()
+            || library.plugin_desc_size < min
+            || !library.plugin_desc_size.is_multiple_of(align)
+            || !(library.plugins as usize).is_multiple_of(align))
+    {
         return Err(Error::Load(format!(
-            "{}: malformed plugin table (descriptor size {})",
+            "{}: malformed plugin table (descriptor size {}: at least {min} and a multiple of {align}, \
+             at an address aligned to {align})",
             path.display(),
             library.plugin_desc_size
         )));
@@ -240,7 +255,7 @@ impl PluginHandle {
     /// Creates an env instance.
     pub fn create_env(&self, config: &Json) -> Result<Box<dyn Env>> {
         let vt: WmEnvVTable = unsafe { read_table(self.vtable) }
-            .ok_or_else(|| Error::Load(format!("plugin `{}`: malformed env table", self.name)))?;
+            .map_err(|why| Error::Load(format!("plugin `{}`: malformed env table: {why}", self.name)))?;
         let missing = [
             ("spec", vt.spec.is_none()),
             ("reset", vt.reset.is_none()),
@@ -275,7 +290,7 @@ impl PluginHandle {
     /// Creates a policy instance for `context`.
     pub fn create_policy(&self, config: &Json, context: &PolicyContext) -> Result<Box<dyn Policy>> {
         let vt: WmPolicyVTable = unsafe { read_table(self.vtable) }
-            .ok_or_else(|| Error::Load(format!("plugin `{}`: malformed policy table", self.name)))?;
+            .map_err(|why| Error::Load(format!("plugin `{}`: malformed policy table: {why}", self.name)))?;
         if vt.spec.is_none() || vt.act.is_none() || vt.destroy.is_none() {
             return Err(Error::Load(format!(
                 "plugin `{}`: its policy table needs spec, act and destroy",
@@ -304,7 +319,7 @@ impl PluginHandle {
     /// Creates a world-model instance for `context`.
     pub fn create_world_model(&self, config: &Json, context: &WorldModelContext) -> Result<Box<dyn WorldModel>> {
         let vt: WmWorldModelVTable = unsafe { read_table(self.vtable) }
-            .ok_or_else(|| Error::Load(format!("plugin `{}`: malformed world-model table", self.name)))?;
+            .map_err(|why| Error::Load(format!("plugin `{}`: malformed world-model table: {why}", self.name)))?;
         let required = [
             vt.spec.is_none(),
             vt.encode.is_none(),

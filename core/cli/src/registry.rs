@@ -200,10 +200,12 @@ impl Entry {
     /// Creates a policy.
     pub fn make_policy(&self, config: &Json, context: &PolicyContext) -> Result<Box<dyn Policy>> {
         match &self.source {
+            // Built-in plugins run in this process: a panic in one is fenced into an error.
+            // (A library's plugins catch their own at the C ABI.)
             Source::Static(StaticPlugin {
                 factory: Factory::Policy(f),
                 ..
-            }) => f(config, context),
+            }) => wm_core::fence::FencedPolicy::make(&self.name, || f(config, context)),
             Source::Dynamic(h) => h.create_policy(config, context),
             Source::Deferred(d) => d.handle()?.create_policy(config, context),
             Source::Static(_) | Source::Dream(_) => Err(self.wrong_kind(PluginKind::Policy)),
@@ -216,7 +218,7 @@ impl Entry {
             Source::Static(StaticPlugin {
                 factory: Factory::WorldModel(f),
                 ..
-            }) => f(config, context),
+            }) => wm_core::fence::FencedWorldModel::make(&self.name, || f(config, context)),
             Source::Dynamic(h) => h.create_world_model(config, context),
             Source::Deferred(d) => d.handle()?.create_world_model(config, context),
             Source::Static(_) | Source::Dream(_) => Err(self.wrong_kind(PluginKind::WorldModel)),

@@ -975,8 +975,9 @@ mod tests {
     #[test]
     fn other_versions_truncations_and_trailing_bytes_are_refused() {
         for m in samples() {
-            let e = decode(&encode_with_version(2, &m)).unwrap_err();
-            assert!(e.to_string().contains("version 2"), "{e}");
+            let other = VERSION + 1;
+            let e = decode(&encode_with_version(other, &m)).unwrap_err();
+            assert!(e.to_string().contains(&format!("version {other}")), "{e}");
             let b = encode(&m);
             for cut in 0..b.len() {
                 assert!(decode(&b[..cut]).is_err(), "{m:?} cut at {cut}");

@@ -232,6 +232,7 @@ impl RemoteEnv {
         let deadline = Instant::now() + secs(env.cfg.connect_timeout);
         let (sim, info) = env.acquire(deadline, None)?;
         env.topics = info.topics && env.cfg.topics;
+        check_sizes(&sim, &info.spec, env.cfg.max_message_bytes)?;
         env.spec = info.spec;
         env.last_obs = env.spec.observation_space.zeros();
         env.sim = Some(sim);
@@ -427,6 +428,30 @@ impl RemoteEnv {
             RequestError::Failed(e) => e.to_string(),
         }
     }
+}
+
+/// Refuses a spec whose observations or frames could not arrive in a message of
+/// `max_bytes` (or whose sizes overflow), before anything is allocated for them: a rogue
+/// or broken simulator must not make the agent allocate what it declares.
+fn check_sizes(sim: &str, spec: &EnvSpec, max_bytes: usize) -> Result<()> {
+    let bytes = |dims: &[usize], elem: usize| dims.iter().try_fold(elem, |a, &d| a.checked_mul(d));
+    let space = &spec.observation_space;
+    let obs = bytes(&space.shape(), space.dtype().size());
+    let frame = spec.render_size.map(|[h, w]| bytes(&[h, w], 3));
+    for (what, size) in [("observations", Some(obs)), ("rendered frames", frame)] {
+        match size {
+            Some(Some(n)) if n <= max_bytes => {}
+            Some(n) => {
+                return Err(Error::Shape(format!(
+                    "simulator `{sim}` declares {what} of {} bytes, more than the {max_bytes} a message may \
+                     carry (env.max_message_bytes); raise that key if the simulator is right",
+                    n.map_or("more than fit in memory".to_string(), |n| n.to_string())
+                )));
+            }
+            None => {}
+        }
+    }
+    Ok(())
 }
 
 impl Env for RemoteEnv {

@@ -428,41 +428,51 @@ fn a_simulator_of_another_protocol_version_is_refused_at_once() {
     assert!(start.elapsed() < Duration::from_secs(10), "took {:?}", start.elapsed());
 }
 
-#[test]
-fn a_simulator_that_answers_a_reset_as_stale_is_an_error_not_a_crash() {
-    // A rogue simulator: a proper spec and open, then a stale-episode error for the reset,
-    // which a conforming simulator never sends (a reset starts the episode).
+/// A rogue simulator `name` on `port`: it answers the spec request with `spec`, a reset with
+/// `reset`, and anything else with `Ok`.
+fn rogue(name: &str, port: u16, spec: wm_core::EnvSpec, reset: Body<'static>) -> zenoh::Session {
     let fake = NetConfig {
-        listen: Some(vec![endpoint(17413)]),
+        listen: Some(vec![endpoint(port)]),
         ..Default::default()
     }
     .open()
     .unwrap();
-    let spec = reach(serde_json::json!({})).spec();
-    let _q = fake
-        .declare_queryable("wmrun/rogue/*")
+    fake.declare_queryable(format!("wmrun/{name}/*"))
         .callback(move |q| {
             let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
             let m = protocol::decode(&bytes, Limits::default()).unwrap();
-            let body = match m.body {
-                Body::SpecRequest => Body::Spec(Box::new(protocol::SimInfo {
-                    protocol: protocol::VERSION,
-                    mode: Mode::Lockstep,
-                    rate_hz: None,
-                    topics: false,
-                    spec: spec.clone(),
-                })),
-                Body::Reset { .. } => Body::Error {
-                    code: ErrorCode::Stale,
-                    message: "stale".into(),
-                },
-                _ => Body::Ok,
+            let reply = match m.body {
+                Body::SpecRequest => protocol::encode(
+                    m.header.seq,
+                    m.header.agent,
+                    &Body::Spec(Box::new(protocol::SimInfo {
+                        protocol: protocol::VERSION,
+                        mode: Mode::Lockstep,
+                        rate_hz: None,
+                        topics: false,
+                        spec: spec.clone(),
+                    })),
+                ),
+                Body::Reset { .. } => protocol::encode(m.header.seq, m.header.agent, &reset),
+                _ => protocol::encode(m.header.seq, m.header.agent, &Body::Ok),
             };
-            let reply = protocol::encode(m.header.seq, m.header.agent, &body);
             let _ = q.reply(q.key_expr().clone(), reply).wait();
         })
+        .background()
         .wait()
         .unwrap();
+    fake
+}
+
+#[test]
+fn a_simulator_that_answers_a_reset_as_stale_is_an_error_not_a_crash() {
+    // A reset starts the episode, so a conforming simulator never calls it stale.
+    let spec = reach(serde_json::json!({})).spec();
+    let stale = Body::Error {
+        code: ErrorCode::Stale,
+        message: "stale".into(),
+    };
+    let _sim = rogue("rogue", 17413, spec, stale);
     let mut env = RemoteEnv::new(env_config("rogue", &[17413])).unwrap();
     let mut obs = Tensor::zeros(wm_core::DType::F32, &[4]);
     let e = env
@@ -470,4 +480,21 @@ fn a_simulator_that_answers_a_reset_as_stale_is_an_error_not_a_crash() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("rogue") && e.contains("stale") && e.contains("reset"), "{e}");
+}
+
+#[test]
+fn a_simulator_declaring_huge_observations_is_refused_before_allocating() {
+    let mut spec = reach(serde_json::json!({})).spec();
+    for (port, shape, render) in [
+        (17414, vec![1 << 20, 1 << 20, 3], None),
+        (17415, vec![usize::MAX / 2, 4], None),
+        (17416, vec![4], Some([1 << 30, 1 << 30])),
+    ] {
+        spec.observation_space = wm_core::Space::uniform_box(&shape, wm_core::DType::U8, 0.0, 255.0);
+        spec.render_size = render;
+        let name = format!("huge{port}");
+        let _sim = rogue(&name, port, spec.clone(), Body::Ok);
+        let e = RemoteEnv::new(env_config(&name, &[port])).err().unwrap().to_string();
+        assert!(e.contains(&name) && e.contains("max_message_bytes"), "{e}");
+    }
 }
