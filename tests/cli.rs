@@ -789,3 +789,46 @@ fn export_writes_the_agent_and_refuses_to_clobber() {
         .collect();
     assert!(leftovers.is_empty(), "temporary export directories left behind");
 }
+
+/// `wmrun config` names the preset file its defaults came from (a file in the repository
+/// that people can read and copy), and says so when there is none.
+#[test]
+fn config_names_the_preset_file() {
+    let out = run_ok(&["config", "--env", "carracing", "--policy", "ppo-latent"]);
+    let file = out
+        .lines()
+        .next()
+        .and_then(|l| l.split_whitespace().find(|w| w.starts_with("core/cli/presets/")))
+        .unwrap_or_else(|| panic!("no preset named:\n{out}"));
+    assert!(Path::new(env!("CARGO_MANIFEST_DIR")).join(file).exists(), "{file}");
+    assert!(out.contains("frame_skip = 4"), "{out}");
+    let paper = run_ok(&[
+        "config",
+        "--env",
+        "carracing",
+        "--policy",
+        "ppo-latent",
+        "--preset",
+        "paper",
+    ]);
+    assert!(
+        paper
+            .lines()
+            .next()
+            .unwrap()
+            .contains("carracing-ppo-latent-paper.toml"),
+        "{paper}"
+    );
+    let none = run_ok(&["config", "--env", "reach", "--policy", "random"]);
+    assert!(none.lines().next().unwrap().contains("no preset"), "{none}");
+    let off = run_ok(&[
+        "config",
+        "--env",
+        "carracing",
+        "--policy",
+        "ppo-pixels",
+        "--set",
+        "run.presets=false",
+    ]);
+    assert!(off.lines().next().unwrap().contains("no preset"), "{off}");
+}
