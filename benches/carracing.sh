@@ -4,11 +4,7 @@
 # Makes a pinned benchmark venv (benches/requirements-bench.txt) in target/bench-venv.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-venv=target/bench-venv
-if [ ! -x "$venv/bin/python" ]; then
-    python3 -m venv "$venv"
-    "$venv/bin/pip" install -q --disable-pip-version-check -r benches/requirements-bench.txt
-fi
+venv=$(bash benches/bench-venv.sh)
 cargo build --release -q
 ours=$(target/release/wmrun bench --env carracing --steps 20000 | awk '/^1 env, 1 thread/ {print $5}')
 gym=$("$venv/bin/python" benches/gym_carracing.py --steps 1000 --timing-only | awk '/with 96x96 pixel observations/ {print $(NF-1)}')

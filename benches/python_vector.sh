@@ -5,11 +5,6 @@
 # builds the wmrun module into it in release mode.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-venv=target/bench-venv
-if [ ! -x "$venv/bin/python" ]; then
-    python3 -m venv "$venv"
-    "$venv/bin/pip" install -q --disable-pip-version-check -r benches/requirements-bench.txt
-fi
-"$venv/bin/pip" install -q --disable-pip-version-check maturin==1.16.0 safetensors==0.8.0
+venv=$(bash benches/bench-venv.sh)
 VIRTUAL_ENV="$PWD/$venv" "$venv/bin/maturin" develop --quiet --release --locked --manifest-path python/Cargo.toml
 "$venv/bin/python" benches/python_vector.py "$@"

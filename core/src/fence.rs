@@ -31,6 +31,21 @@ struct Fence {
 }
 
 impl Fence {
+    fn new(what: &'static str, name: &str) -> Self {
+        Fence {
+            what,
+            name: name.into(),
+            panicked: false,
+        }
+    }
+
+    /// Runs a plugin's constructor behind a new fence.
+    fn make<T>(what: &'static str, name: &str, make: impl FnOnce() -> Result<T>) -> Result<(T, Fence)> {
+        let mut fence = Fence::new(what, name);
+        let inner = fence.call("its construction", make)?;
+        Ok((inner, fence))
+    }
+
     fn call<T>(&mut self, call: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
         if self.panicked {
             return Err(Error::Panic(format!(
@@ -75,22 +90,13 @@ impl FencedPolicy {
     pub fn new(inner: Box<dyn Policy>, name: &str) -> Self {
         FencedPolicy {
             inner,
-            fence: Fence {
-                what: "policy",
-                name: name.into(),
-                panicked: false,
-            },
+            fence: Fence::new("policy", name),
         }
     }
 
     /// Makes a policy with `make` behind a fence (a panic while making it is an error too).
     pub fn make(name: &str, make: impl FnOnce() -> Result<Box<dyn Policy>>) -> Result<Box<dyn Policy>> {
-        let mut fence = Fence {
-            what: "policy",
-            name: name.into(),
-            panicked: false,
-        };
-        let inner = fence.call("its construction", make)?;
+        let (inner, fence) = Fence::make("policy", name, make)?;
         Ok(Box::new(FencedPolicy { inner, fence }))
     }
 }
@@ -128,12 +134,7 @@ pub struct FencedWorldModel {
 impl FencedWorldModel {
     /// Makes a world model with `make` behind a fence (a panic while making it is an error too).
     pub fn make(name: &str, make: impl FnOnce() -> Result<Box<dyn WorldModel>>) -> Result<Box<dyn WorldModel>> {
-        let mut fence = Fence {
-            what: "world model",
-            name: name.into(),
-            panicked: false,
-        };
-        let inner = fence.call("its construction", make)?;
+        let (inner, fence) = Fence::make("world model", name, make)?;
         Ok(Box::new(FencedWorldModel { inner, fence }))
     }
 }
