@@ -13,6 +13,7 @@
 //! - [`check`]: the conformance suite behind `wmrun check`.
 //! - [`dataset`]: rollout datasets on disk (atomic, appendable chunk files).
 
+#![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod batch;

@@ -27,6 +27,7 @@
 //!
 //! [`read_events`] reads such files back (verifying both checksums of every record).
 
+#![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
 mod proto;

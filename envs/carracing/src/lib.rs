@@ -68,6 +68,7 @@
 //!   off-playfield step still makes the whole step's reward -100); `max_steps` counts env
 //!   steps.
 
+#![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod car;

@@ -12,6 +12,7 @@
 //!   distance), plus 1 on reaching it within `goal_radius`, which terminates the episode.
 //!   A step that would leave the square is clamped to its edge.
 //! - Truncation after `max_steps` steps. Deterministic for a given seed and actions.
+#![forbid(unsafe_code)]
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -11,6 +11,7 @@
 //! cargo build -p wmrun-example-custom-policy
 //! wmrun --plugin target/debug/libwmrun_example_custom_policy.so --env reach --policy hill-climb
 //! ```
+#![forbid(unsafe_code)]
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -16,6 +16,7 @@
 
 // The least-squares code indexes several matrices with the same loop variables; index loops
 // read closer to the maths than iterator chains there.
+#![forbid(unsafe_code)]
 #![allow(clippy::needless_range_loop)]
 
 use serde::{Deserialize, Serialize};

@@ -22,6 +22,7 @@
 //! the host passes to `act`. A checkpoint holds the weights, Adam's moments, the generator's
 //! position, the update counter and the reward normaliser, so a loaded policy continues
 //! exactly as the saved one would have.
+#![forbid(unsafe_code)]
 
 pub mod config;
 pub mod dist;

@@ -7,6 +7,7 @@
 //!
 //! The crate also provides [`brownian`], the exploration policy used to collect a world
 //! model's first data.
+#![forbid(unsafe_code)]
 
 pub mod brownian;
 

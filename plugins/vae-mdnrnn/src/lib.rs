@@ -31,6 +31,7 @@
 //! Every parameter is drawn from a generator seeded by the run's seed, so the same seed
 //! gives the same model; checkpoints are safetensors files holding the weights and both
 //! Adam states, written atomically and checked in full before anything is loaded.
+#![forbid(unsafe_code)]
 
 pub mod model;
 pub mod params;
