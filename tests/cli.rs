@@ -615,6 +615,51 @@ fn a_second_run_into_a_run_directory_is_refused() {
     assert!(config.contains("seed = 9"), "{config}");
 }
 
+/// `wmrun train --resume` takes only the keys a resumed run may change, through the same
+/// parser as a fresh run's `--set` (typed values, errors naming the key, exit status 2), and
+/// trains further when given a larger `run.total_steps`.
+#[test]
+fn resume_takes_only_its_keys_through_the_config_parser() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(&[
+        "--env",
+        "reach",
+        "--policy",
+        "random",
+        "--set",
+        "run.total_steps=512",
+        "--set",
+        "run.num_envs=2",
+        "--set",
+        &format!("run.out_dir={:?}", dir.path().to_str().unwrap()),
+        "--set",
+        "run.name=\"r\"",
+    ]);
+    let run = dir.path().join("r");
+    let run = run.to_str().unwrap();
+    for (set, says) in [
+        ("policy.seed=3", "policy.seed"),
+        ("run.seed=3", "only run.total_steps and run.progress"),
+        ("run.total_steps=\"many\"", "run.total_steps"),
+        ("run.progress=1", "run.progress"),
+    ] {
+        let out = wmrun().args(["train", "--resume", run, "--set", set]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{set}: {err}");
+        assert!(err.contains(says), "{set}: {err}");
+    }
+    let out = run_ok(&[
+        "train",
+        "--resume",
+        run,
+        "--set",
+        "run.total_steps=1024",
+        "--set",
+        "run.progress=false",
+    ]);
+    assert!(out.contains("1024 env steps"), "{out}");
+}
+
 /// `wmrun eval` writes eval.json with the summary statistics, and refuses a seed range that
 /// holds one of the run's training episodes.
 #[test]

@@ -584,24 +584,6 @@ fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
     let overrides = a.overrides();
     let s = match &a.resume {
         Some(dir) => {
-            let mut total = None;
-            let mut progress = None;
-            for set in &overrides.sets {
-                match set.split_once('=') {
-                    Some(("run.total_steps", v)) => {
-                        total = Some(v.trim().parse().map_err(|_| {
-                            wm_core::Error::config("run.total_steps", format!("`{v}` is not a number of steps"))
-                        })?)
-                    }
-                    Some(("run.progress", v)) => progress = Some(v.trim() == "true"),
-                    _ => {
-                        return Err(wm_core::Error::config(
-                            set.as_str(),
-                            "a resumed run keeps its config: only run.total_steps and run.progress can be changed",
-                        ));
-                    }
-                }
-            }
             if overrides.env.is_some()
                 || overrides.policy.is_some()
                 || overrides.world_model.is_some()
@@ -612,7 +594,7 @@ fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
                     "a resumed run keeps its env, policy, world model and config file",
                 ));
             }
-            wmrun::train::resume(registry, dir, total, progress)?
+            wmrun::train::resume(registry, dir, &overrides.sets)?
         }
         None => {
             let config = RunConfig::load(a.config.as_deref(), &overrides)?;

@@ -829,14 +829,27 @@ fn holds_a_run(dir: &Path) -> bool {
         .any(|f| dir.join(f).exists())
 }
 
-/// Continues the run in `dir` from its last checkpoint. `overrides` of `run.total_steps` or
-/// `run.progress` (e.g. to train longer) are applied to the run's saved config.
-pub fn resume(
-    registry: &Registry,
-    dir: &Path,
-    total_steps: Option<u64>,
-    progress: Option<bool>,
-) -> Result<TrainSummary> {
+/// The config keys a resumed run may change (`wmrun train --resume DIR --set KEY=VALUE`):
+/// how long it trains and whether it shows progress. Anything else would make the resumed
+/// run another run than the one its checkpoints belong to.
+pub const RESUME_KEYS: [&str; 2] = ["run.total_steps", "run.progress"];
+
+/// Continues the run in `dir` from its last checkpoint. `sets` (`KEY=VALUE`, keys of
+/// [`RESUME_KEYS`] only) are applied to the run's saved config by the same parser as a fresh
+/// run's `--set` (e.g. `run.total_steps=960000` to train longer).
+pub fn resume(registry: &Registry, dir: &Path, sets: &[String]) -> Result<TrainSummary> {
+    for set in sets {
+        let key = set.split_once('=').map_or(set.as_str(), |(k, _)| k.trim());
+        if !RESUME_KEYS.contains(&key) {
+            return Err(Error::config(
+                key,
+                format!(
+                    "a resumed run keeps its config: only {} can be changed",
+                    RESUME_KEYS.join(" and ")
+                ),
+            ));
+        }
+    }
     let cfg_path = dir.join("config.toml");
     if !cfg_path.exists() {
         return Err(Error::Io(format!(
@@ -844,13 +857,12 @@ pub fn resume(
             dir.display()
         )));
     }
-    let mut config = RunConfig::load(Some(&cfg_path), &crate::config::Overrides::default())?;
-    if let Some(t) = total_steps {
-        config.run.total_steps = t;
-    }
-    if let Some(p) = progress {
-        config.run.progress = p;
-    }
+    // The same parser as a fresh run's `--set`, so values are typed and checked alike.
+    let overrides = crate::config::Overrides {
+        sets: sets.to_vec(),
+        ..Default::default()
+    };
+    let mut config = RunConfig::load(Some(&cfg_path), &overrides)?;
     // The run directory stays where it is, even if it was moved since.
     config.run.out_dir = dir.parent().unwrap_or(Path::new(".")).display().to_string();
     config.run.name = Some(dir.file_name().unwrap_or_default().to_string_lossy().into_owned());
