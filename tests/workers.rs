@@ -392,3 +392,59 @@ fn the_world_model_loop_runs_over_workers() {
         assert!(x["imagined/updates"].as_f64().unwrap() > 0.0, "{x}");
     }
 }
+
+/// A peer that joins as a worker and answers every version with a rollout of another shape
+/// (no steps, no envs) is left out like a missing worker: the learner says so, learns from the
+/// real worker's rollouts, and the run ends normally.
+#[test]
+fn a_misshapen_rollout_is_left_out_not_merged() {
+    use wm_env_zenoh::NetConfig;
+    use wm_env_zenoh::learn::{Next, WorkerLink};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path();
+    let port = 17453;
+    let mut learner = Proc::spawn(
+        train_cmd(
+            out,
+            "dist",
+            &learner_sets(port, &["run.workers.timeout_s=20", "run.total_steps=4096"]),
+        ),
+        out.join("learner.log"),
+        "the learner",
+    );
+    let net = NetConfig {
+        connect: Some(vec![format!("tcp/127.0.0.1:{port}")]),
+        ..Default::default()
+    };
+    let (link, welcome) = WorkerLink::join(&net, &format!("t{port}"), "rogue", Duration::from_secs(60)).unwrap();
+    let mut w = worker(out, port, "real");
+    let rogue = std::thread::spawn(move || {
+        let mut have = 0;
+        let mut sent = 0;
+        while let Ok(Next::Weights(weights)) = link.next_weights(have, None) {
+            have = weights.version;
+            let empty =
+                wm_core::TensorDict::new().with("ppo/log_probs", wm_core::Tensor::from_f32(&[0, 0], vec![]).unwrap());
+            match link.send_rollout(welcome.index, have, empty) {
+                Ok(None) => sent += 1,
+                _ => break,
+            }
+        }
+        sent
+    });
+    learner.wait_ok(Duration::from_secs(600));
+    w.wait_ok(Duration::from_secs(30));
+    let sent = rogue.join().unwrap();
+    assert!(sent >= 1, "the rogue sent nothing:\n{}", learner.log());
+    let log = learner.log();
+    assert!(
+        log.contains("sent a rollout of shape Some([0, 0])") && log.contains("left out"),
+        "{log}"
+    );
+    let m = metrics(&out.join("dist"));
+    assert_eq!(m.len(), 4096usize.div_ceil(4 * 128), "every iteration ran");
+    assert!(
+        m.iter().all(|x| x["workers/rollouts"] == 1.0),
+        "only the real worker's rollouts were used"
+    );
+}

@@ -67,6 +67,9 @@ pub(crate) struct Remote {
     world_model: Option<(u64, Vec<u8>)>,
     #[cfg(feature = "zenoh")]
     world_model_version: u64,
+    /// `[rollout_steps, num_envs / count]`: the shape of every worker's rollout.
+    #[cfg(feature = "zenoh")]
+    rollout_shape: [usize; 2],
 }
 
 #[cfg(feature = "zenoh")]
@@ -106,6 +109,7 @@ impl Remote {
             section: w.clone(),
             world_model: None,
             world_model_version: 0,
+            rollout_shape: [run.rollout_steps, run.num_envs / w.count.max(1)],
         })
     }
 
@@ -187,12 +191,38 @@ impl Remote {
                 ),
             );
         }
-        let dicts: Vec<_> = g.rollouts.into_iter().map(|r| r.dict).collect();
+        // A worker's rollout of another shape (a bug, or a peer that is not what it says) is
+        // left out like a missing one, never merged into the batch.
+        let want = self.rollout_shape;
+        let mut dicts = Vec::with_capacity(g.rollouts.len());
+        let mut misshapen = 0usize;
+        for r in g.rollouts {
+            let shape = r.dict.get_opt("ppo/log_probs").map(|t| t.shape().to_vec());
+            if shape.as_deref() == Some(&want[..]) {
+                dicts.push(r.dict);
+            } else {
+                misshapen += 1;
+                say(
+                    bar,
+                    format!(
+                        "version {version}: worker {} sent a rollout of shape {shape:?}, not {want:?} \
+                         (rollout_steps x its envs): left out",
+                        r.index
+                    ),
+                );
+            }
+        }
+        if dicts.is_empty() {
+            return Err(Error::other(format!(
+                "version {version}: no usable rollout came from any worker (run.workers.timeout_s = {})",
+                s.timeout_s
+            )));
+        }
         let merged = crate::rollout::from_dict(&crate::rollout::merge(&dicts)?)?;
         bar.inc((merged.n * merged.batch.get(wm_core::batch::rollout::LOG_PROBS)?.shape()[0]) as u64);
         let mut m = Metrics::new();
         m.insert("workers/rollouts".into(), dicts.len() as f64);
-        m.insert("workers/missing".into(), g.missing.len() as f64);
+        m.insert("workers/missing".into(), (g.missing.len() + misshapen) as f64);
         m.insert("workers/stale".into(), g.stale as f64);
         m.insert("workers/rejected".into(), self.learner.rejections().total() as f64);
         m.insert("time/wait_s".into(), wait_s);
