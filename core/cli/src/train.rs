@@ -459,6 +459,18 @@ impl EpisodeLog {
         let mut log = EpisodeLog::new(states.len());
         let mut replays = Vec::new();
         for (i, s) in states.iter().enumerate() {
+            // The step count comes from the file: it must describe the actions the file holds
+            // before anything is sized by it.
+            let held = match action_space.dtype() {
+                DType::I64 => s.actions_i64.len(),
+                _ => s.actions_f32.len(),
+            };
+            if s.steps.checked_mul(width) != Some(held) {
+                return Err(Error::Shape(format!(
+                    "trainer.json: env {i} records {} steps but holds {held} action values ({width} per step)",
+                    s.steps
+                )));
+            }
             let mut acts = Vec::with_capacity(s.steps);
             for k in 0..s.steps {
                 let a = match action_space.dtype() {
@@ -1375,4 +1387,26 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         mean_return: returns.summary().map(|s| s.0),
         episodes: returns.total,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_trainer_state_with_absurd_step_counts_is_an_error_not_an_allocation() {
+        let space = Space::discrete(5);
+        let state = |steps: usize, actions: Vec<i64>| EnvState {
+            episode: 3,
+            actions_f32: vec![],
+            actions_i64: actions,
+            steps,
+        };
+        let (log, replays) = EpisodeLog::from_states(&[state(2, vec![1, 4])], &space).unwrap();
+        assert_eq!((log.episode[0], replays[0].actions.len()), (3, 2));
+        for bad in [state(usize::MAX, vec![1]), state(1 << 40, vec![]), state(3, vec![1, 4])] {
+            let e = EpisodeLog::from_states(&[bad], &space).err().unwrap().to_string();
+            assert!(e.contains("trainer.json") && e.contains("action values"), "{e}");
+        }
+    }
 }
