@@ -682,6 +682,79 @@ mod tests {
         assert!(n > 0);
     }
 
+    /// Corrupted chunks of both formats (random bytes flipped, cut short, a header rewritten
+    /// with random lengths) are errors, never panics or huge allocations: 4,000 cases.
+    #[test]
+    fn corrupted_chunks_never_panic() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let dir = tempfile::tempdir().unwrap();
+        let eps = vec![episode(5, 3), episode(2, 7)];
+        let valid = [chunk_bytes(&header(), &eps).unwrap(), legacy_bytes(&header(), &eps)];
+        let (mut cases, mut refused) = (0, 0);
+        for i in 0..4_000 {
+            let mut b = valid[i % 2].clone();
+            match rng.random_range(0..3) {
+                0 => {
+                    for _ in 0..rng.random_range(1..6) {
+                        let k = rng.random_range(0..b.len());
+                        b[k] = rng.random();
+                    }
+                }
+                1 => b.truncate(rng.random_range(0..b.len())),
+                _ => {
+                    // Valid framing around a header that lies about the episode lengths.
+                    let mut h = header();
+                    h.episode_lengths = (0..rng.random_range(0..4))
+                        .map(|_| {
+                            if rng.random() {
+                                rng.random::<u64>() as usize
+                            } else {
+                                rng.random_range(0..10)
+                            }
+                        })
+                        .collect();
+                    let json = serde_json::to_string(&h).unwrap();
+                    if i % 2 == 0 {
+                        let st = safetensors::SafeTensors::deserialize(&valid[0]).unwrap();
+                        let arrays: Vec<(String, Raw)> = st
+                            .tensors()
+                            .into_iter()
+                            .map(|(n, t)| {
+                                (
+                                    n,
+                                    Raw {
+                                        dtype: t.dtype(),
+                                        shape: t.shape().to_vec(),
+                                        bytes: t.data().to_vec(),
+                                    },
+                                )
+                            })
+                            .collect();
+                        let meta = std::collections::HashMap::from([
+                            ("format".to_string(), FORMAT.to_string()),
+                            ("header".to_string(), json),
+                        ]);
+                        b = safetensors::serialize(arrays.iter().map(|(k, r)| (k.as_str(), r)), Some(meta)).unwrap();
+                    } else {
+                        b = MAGIC.to_vec();
+                        b.extend_from_slice(&(json.len() as u32).to_le_bytes());
+                        b.extend_from_slice(json.as_bytes());
+                        b.extend(std::iter::repeat_n(0u8, rng.random_range(0..200)));
+                    }
+                }
+            }
+            let ext = if i % 2 == 0 { "safetensors" } else { "wmd" };
+            let p = dir.path().join(format!("chunk-000000.{ext}"));
+            std::fs::write(&p, &b).unwrap();
+            cases += 1;
+            refused += usize::from(read_chunk(&p).is_err());
+            let _ = read_header(&p);
+        }
+        eprintln!("corrupted chunks: {cases} cases, {refused} refused, none panicked");
+        assert!(refused > cases / 2, "{refused} of {cases}");
+    }
+
     #[test]
     fn sequences_have_the_documented_layout() {
         let eps = vec![episode(5, 3)];
