@@ -615,12 +615,8 @@ fn a_second_run_into_a_run_directory_is_refused() {
     assert!(config.contains("seed = 9"), "{config}");
 }
 
-/// `wmrun train --resume` takes only the keys a resumed run may change, through the same
-/// parser as a fresh run's `--set` (typed values, errors naming the key, exit status 2), and
-/// trains further when given a larger `run.total_steps`.
-#[test]
-fn resume_takes_only_its_keys_through_the_config_parser() {
-    let dir = tempfile::tempdir().unwrap();
+/// A 512-step `random` run on `reach` (2 envs) into `out/name`, for the tests that need a run.
+fn quick_run(out: &Path, name: &str) {
     run_ok(&[
         "--env",
         "reach",
@@ -631,10 +627,19 @@ fn resume_takes_only_its_keys_through_the_config_parser() {
         "--set",
         "run.num_envs=2",
         "--set",
-        &format!("run.out_dir={:?}", dir.path().to_str().unwrap()),
+        &format!("run.out_dir={:?}", out.to_str().unwrap()),
         "--set",
-        "run.name=\"r\"",
+        &format!("run.name={name:?}"),
     ]);
+}
+
+/// `wmrun train --resume` takes only the keys a resumed run may change, through the same
+/// parser as a fresh run's `--set` (typed values, errors naming the key, exit status 2), and
+/// trains further when given a larger `run.total_steps`.
+#[test]
+fn resume_takes_only_its_keys_through_the_config_parser() {
+    let dir = tempfile::tempdir().unwrap();
+    quick_run(dir.path(), "r");
     let run = dir.path().join("r");
     let run = run.to_str().unwrap();
     for (set, says) in [
@@ -665,20 +670,7 @@ fn resume_takes_only_its_keys_through_the_config_parser() {
 #[test]
 fn eval_writes_json_and_refuses_training_seeds() {
     let dir = tempfile::tempdir().unwrap();
-    run_ok(&[
-        "--env",
-        "reach",
-        "--policy",
-        "random",
-        "--set",
-        "run.total_steps=512",
-        "--set",
-        "run.num_envs=2",
-        "--set",
-        &format!("run.out_dir={:?}", dir.path().to_str().unwrap()),
-        "--set",
-        "run.name=\"e\"",
-    ]);
+    quick_run(dir.path(), "e");
     let first = wm_core::vec_env::episode_seed(0, 0, 0).to_string();
     let run = dir.path().join("e");
     let out = run_ok(&["eval", run.to_str().unwrap(), "--episodes", "4"]);
