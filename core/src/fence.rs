@@ -46,36 +46,41 @@ impl Fence {
         Ok((inner, fence))
     }
 
+    /// Runs `f` (the plugin's `call`) unless the plugin panicked before; a panic in it
+    /// becomes an error and marks the plugin.
     fn call<T>(&mut self, call: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
-        if self.panicked {
-            return Err(Error::Panic(format!(
-                "{} `{}` panicked earlier, so its state is unknown; {call} is refused (restart from a checkpoint)",
-                self.what, self.name
-            )));
-        }
-        match catch_unwind(AssertUnwindSafe(f)) {
-            Ok(r) => r,
-            Err(payload) => {
-                self.panicked = true;
-                Err(Error::Panic(format!(
-                    "{} `{}` panicked in {call}: {} (a bug in the plugin; the run's checkpoints are unchanged)",
-                    self.what,
-                    self.name,
-                    panic_text(payload.as_ref())
-                )))
-            }
-        }
+        let (r, panicked) = self.guard(call, f);
+        self.panicked |= panicked;
+        r
     }
 
     /// [`Fence::call`] for `&self` methods (save, export): a panic there is reported but
     /// does not mark the plugin, whose state such calls do not change.
     fn call_ref<T>(&self, call: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
-        let mut probe = Fence {
-            what: self.what,
-            name: self.name.clone(),
-            panicked: self.panicked,
-        };
-        probe.call(call, f)
+        self.guard(call, f).0
+    }
+
+    /// The result of `f` behind the fence, and whether it panicked.
+    fn guard<T>(&self, call: &str, f: impl FnOnce() -> Result<T>) -> (Result<T>, bool) {
+        if self.panicked {
+            let m = format!(
+                "{} `{}` panicked earlier, so its state is unknown; {call} is refused (restart from a checkpoint)",
+                self.what, self.name
+            );
+            return (Err(Error::Panic(m)), false);
+        }
+        match catch_unwind(AssertUnwindSafe(f)) {
+            Ok(r) => (r, false),
+            Err(payload) => {
+                let m = format!(
+                    "{} `{}` panicked in {call}: {} (a bug in the plugin; the run's checkpoints are unchanged)",
+                    self.what,
+                    self.name,
+                    panic_text(payload.as_ref())
+                );
+                (Err(Error::Panic(m)), true)
+            }
+        }
     }
 }
 
