@@ -835,7 +835,7 @@ fn config_names_the_preset_file() {
     let file = out
         .lines()
         .next()
-        .and_then(|l| l.split_whitespace().find(|w| w.starts_with("core/cli/presets/")))
+        .and_then(|l| l.split_whitespace().find(|w| w.starts_with("src/presets/")))
         .unwrap_or_else(|| panic!("no preset named:\n{out}"));
     assert!(Path::new(env!("CARGO_MANIFEST_DIR")).join(file).exists(), "{file}");
     assert!(out.contains("frame_skip = 4"), "{out}");
@@ -868,4 +868,67 @@ fn config_names_the_preset_file() {
         "run.presets=false",
     ]);
     assert!(off.lines().next().unwrap().contains("no preset"), "{off}");
+}
+
+/// The world-model update keys: `run.world_model_replay` mixes windows of the pretraining
+/// episodes into each update (as many as the rollout gives, at 1.0), and
+/// `run.world_model_until` stops the updates once the run has taken that many env steps.
+/// Without pretraining episodes to replay, the run refuses to start and names the key.
+#[test]
+fn world_model_updates_replay_pretraining_and_stop_when_told() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path();
+    let train = |name: &str, extra: &[&str]| {
+        let mut c = wmrun();
+        c.args([
+            "train",
+            "--env",
+            "reach",
+            "--policy",
+            "ppo-latent",
+            "--world-model",
+            "vae-mdnrnn",
+        ]);
+        let sets = [
+            "env.observation=\"pixels\"".to_string(),
+            "env.pixel_size=64".into(),
+            "run.total_steps=768".into(),
+            "run.num_envs=2".into(),
+            "run.rollout_steps=128".into(),
+            "run.world_model_every=1".into(),
+            "run.progress=false".into(),
+            format!("run.out_dir={:?}", out.to_str().unwrap()),
+            format!("run.name={name:?}"),
+        ];
+        for s in sets.iter().map(String::as_str).chain(extra.iter().copied()) {
+            c.args(["--set", s]);
+        }
+        c.output().unwrap()
+    };
+    let o = train(
+        "replay",
+        &[
+            "run.pretrain_episodes=2",
+            "run.world_model_replay=1.0",
+            "run.world_model_until=512",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = metrics_without_timing(&out.join("replay"));
+    assert_eq!(m.len(), 3, "768 steps of 2 x 128");
+    for x in &m[..2] {
+        let fresh = x["world_model/sequences"].as_f64().unwrap();
+        assert!(fresh > 0.0, "{x}");
+        assert_eq!(x["world_model/replayed_sequences"].as_f64(), Some(fresh), "{x}");
+    }
+    // Iteration 3 starts at 512 env steps: no update.
+    assert!(m[2].get("world_model/sequences").is_none(), "{}", m[2]);
+
+    let o = train("none", &["run.world_model_replay=1.0"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("run.world_model_replay") && err.contains("pretrain"),
+        "{err}"
+    );
 }

@@ -480,14 +480,21 @@ pub fn upgrade(dir: &Path) -> Result<usize> {
 /// Samples sequences of `t` steps (`t + 1` observations) from `episodes`, as a batch in the
 /// layout of [`crate::batch::sequences`]: `[B, T + 1, O...]`, `[B, T, A...]`, `[B, T]`,
 /// `[B, T]`. Episodes shorter than `t` are skipped; `starts` picks `(episode, start step)`.
-pub fn sequence_batch(episodes: &[Episode], t: usize, starts: &[(usize, usize)]) -> Result<crate::TensorDict> {
+pub fn sequence_batch<E: std::borrow::Borrow<Episode>>(
+    episodes: &[E],
+    t: usize,
+    starts: &[(usize, usize)],
+) -> Result<crate::TensorDict> {
     use crate::batch::sequences;
     let mut obs = Vec::new();
     let mut acts = Vec::new();
     let mut rewards = Vec::new();
     let mut dones = Vec::new();
     for &(e, s) in starts {
-        let ep = episodes.get(e).ok_or_else(|| Error::Shape(format!("no episode {e}")))?;
+        let ep: &Episode = episodes
+            .get(e)
+            .ok_or_else(|| Error::Shape(format!("no episode {e}")))?
+            .borrow();
         if s + t > ep.len() {
             return Err(Error::Shape(format!(
                 "sequence {s}..{} beyond episode of {} steps",

@@ -48,6 +48,30 @@ pub struct EnvSpec {
     pub metadata: Info,
 }
 
+impl EnvSpec {
+    /// Checks that the spec is well formed before a host allocates anything for it: both
+    /// spaces valid ([`Space::validate`], at most [`crate::space::MAX_ELEMENTS`] values),
+    /// and a rendered frame of at most that many pixels.
+    pub fn validate(&self) -> Result<()> {
+        self.observation_space
+            .validate()
+            .map_err(|e| Error::Shape(format!("env `{}` observation space: {e}", self.id)))?;
+        self.action_space
+            .validate()
+            .map_err(|e| Error::Shape(format!("env `{}` action space: {e}", self.id)))?;
+        if let Some([h, w]) = self.render_size
+            && h.checked_mul(w).is_none_or(|n| n > crate::space::MAX_ELEMENTS)
+        {
+            return Err(Error::Shape(format!(
+                "env `{}` renders frames of {h} x {w} pixels, more than {}",
+                self.id,
+                crate::space::MAX_ELEMENTS
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// The result of one step (the observation went into the host's buffer).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Transition {
@@ -138,12 +162,7 @@ impl<E: Env> EnvGuard<E> {
     /// Wraps `inner`, validating its spec.
     pub fn new(inner: E) -> Result<Self> {
         let spec = inner.spec();
-        spec.observation_space
-            .validate()
-            .map_err(|e| Error::Shape(format!("env `{}` observation space: {e}", spec.id)))?;
-        spec.action_space
-            .validate()
-            .map_err(|e| Error::Shape(format!("env `{}` action space: {e}", spec.id)))?;
+        spec.validate()?;
         Ok(EnvGuard {
             inner,
             spec,

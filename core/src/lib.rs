@@ -12,6 +12,7 @@
 //! - [`plugin`]: plugin descriptors and config parsing with key-naming errors.
 //! - [`check`]: the conformance suite behind `wmrun check`.
 //! - [`dataset`]: rollout datasets on disk (atomic, appendable chunk files).
+//! - [`mutate`]: bounded, seeded fuzzing of decoders of outside bytes.
 
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
@@ -22,6 +23,7 @@ pub mod dataset;
 pub mod env;
 pub mod error;
 pub mod fence;
+pub mod mutate;
 pub mod plugin;
 pub mod policy;
 pub mod space;

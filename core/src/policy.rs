@@ -1,9 +1,9 @@
 //! The `Policy` interface: acts on a batch of inputs and learns from rollouts.
 
-use crate::Result;
 use crate::batch::{Metrics, TensorDict};
 use crate::space::Space;
 use crate::tensor::{Tensor, TensorView};
+use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -15,6 +15,18 @@ pub struct PolicySpec {
     pub input_space: Space,
     /// Space of one action.
     pub action_space: Space,
+}
+
+impl PolicySpec {
+    /// Checks both spaces ([`Space::validate`]) before a host allocates anything for them.
+    pub fn validate(&self) -> Result<()> {
+        self.input_space
+            .validate()
+            .map_err(|e| Error::Shape(format!("policy input space: {e}")))?;
+        self.action_space
+            .validate()
+            .map_err(|e| Error::Shape(format!("policy action space: {e}")))
+    }
 }
 
 /// How to choose actions.

@@ -11,6 +11,10 @@ use crate::{Error, Result};
 use rand::Rng;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
+/// The most elements one value of a space may have (2^30: a gigabyte of `u8`); a spec
+/// declaring more is refused before anything is allocated for it.
+pub const MAX_ELEMENTS: usize = 1 << 30;
+
 /// A space of valid values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
@@ -206,14 +210,27 @@ impl Space {
         let bad = |m: String| Err(Error::Shape(m));
         match self {
             Space::Box(b) => {
-                let n = numel(&b.shape);
+                let n = match b.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)) {
+                    Some(n) if n <= MAX_ELEMENTS => n,
+                    _ => {
+                        return bad(format!(
+                            "box shape {:?} has more than {MAX_ELEMENTS} elements, more than a value can hold",
+                            b.shape
+                        ));
+                    }
+                };
                 if !b.low.len_ok(n) || !b.high.len_ok(n) {
                     return bad(format!("box bounds must have 1 or {n} values for shape {:?}", b.shape));
                 }
                 if b.low.any_nan() || b.high.any_nan() {
                     return bad("box bounds contain NaN".into());
                 }
-                for i in 0..n {
+                // Scalar bounds are the same for every element: check them once.
+                let distinct = match (&b.low, &b.high) {
+                    (Bounds::Scalar(_), Bounds::Scalar(_)) => n.min(1),
+                    _ => n,
+                };
+                for i in 0..distinct {
                     let (lo, hi) = (b.low.at(i), b.high.at(i));
                     if lo > hi {
                         return bad(format!("box element {i}: low {lo} > high {hi}"));
@@ -230,9 +247,21 @@ impl Space {
                 Ok(())
             }
             Space::Discrete { n, .. } if *n == 0 => bad("Discrete(n) needs n >= 1".into()),
-            Space::Discrete { .. } => Ok(()),
-            Space::MultiDiscrete { nvec } => match nvec.iter().position(|&k| k == 0) {
-                Some(i) => bad(format!("MultiDiscrete nvec[{i}] is 0; every entry must be >= 1")),
+            Space::Discrete { n, start } => match i64::try_from(*n).ok().and_then(|n| start.checked_add(n)) {
+                Some(_) => Ok(()),
+                None => bad(format!(
+                    "Discrete(n = {n}, start = {start}): its values do not fit in i64"
+                )),
+            },
+            Space::MultiDiscrete { nvec } if nvec.len() > MAX_ELEMENTS => bad(format!(
+                "MultiDiscrete of {} entries, more than {MAX_ELEMENTS}",
+                nvec.len()
+            )),
+            Space::MultiDiscrete { nvec } => match nvec.iter().position(|&k| k == 0 || i64::try_from(k).is_err()) {
+                Some(i) => bad(format!(
+                    "MultiDiscrete nvec[{i}] is {}; every entry must be in 1..=i64::MAX",
+                    nvec[i]
+                )),
                 None => Ok(()),
             },
         }

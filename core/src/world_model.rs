@@ -32,6 +32,34 @@ pub struct WorldModelSpec {
     pub feature_dim: usize,
 }
 
+impl WorldModelSpec {
+    /// Checks the spaces ([`Space::validate`]) and that every size is at least 1 (the state
+    /// may be 0) and at most [`crate::space::MAX_ELEMENTS`], before a host allocates
+    /// anything for them.
+    pub fn validate(&self) -> Result<()> {
+        self.observation_space
+            .validate()
+            .map_err(|e| Error::Shape(format!("world-model observation space: {e}")))?;
+        self.action_space
+            .validate()
+            .map_err(|e| Error::Shape(format!("world-model action space: {e}")))?;
+        let max = crate::space::MAX_ELEMENTS;
+        for (k, v, least) in [
+            ("latent_dim", self.latent_dim, 1),
+            ("state_dim", self.state_dim, 0),
+            ("num_mixtures", self.num_mixtures, 1),
+            ("feature_dim", self.feature_dim, 1),
+        ] {
+            if v < least || v > max {
+                return Err(Error::Shape(format!(
+                    "world-model spec: {k} = {v}, expected {least}..={max}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A diagonal Gaussian mixture over next latents for a batch of `B`, with `K` components
 /// over `L` dimensions.
 #[derive(Clone, Debug, PartialEq)]

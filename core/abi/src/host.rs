@@ -374,8 +374,8 @@ trait Poisonable {
 /// The `spec` function every table starts with.
 type SpecFn = unsafe extern "C" fn(*mut c_void, *const WmSink, *const WmSink) -> i32;
 
-/// Calls an instance's `spec` function (through its poisoning guard) and parses the JSON.
-fn read_spec<T: serde::de::DeserializeOwned>(
+/// Calls an instance's `spec` function (through its poisoning guard) and decodes the JSON.
+fn read_spec<T: Spec>(
     target: &mut impl Poisonable,
     f: SpecFn,
     inst: *mut c_void,
@@ -385,7 +385,38 @@ fn read_spec<T: serde::de::DeserializeOwned>(
     let mut out = Vec::new();
     let sink = vec_sink(&mut out);
     target.call(|err| unsafe { f(inst, &sink, err) })?;
-    parse_json(&out, what, plugin)
+    decode_spec(&out, what, plugin)
+}
+
+/// A spec a plugin returns: parsed from JSON, then checked before the host sizes anything by it.
+trait Spec: serde::de::DeserializeOwned {
+    fn validate(&self) -> Result<()>;
+}
+
+impl Spec for EnvSpec {
+    fn validate(&self) -> Result<()> {
+        EnvSpec::validate(self)
+    }
+}
+
+impl Spec for PolicySpec {
+    fn validate(&self) -> Result<()> {
+        PolicySpec::validate(self)
+    }
+}
+
+impl Spec for WorldModelSpec {
+    fn validate(&self) -> Result<()> {
+        WorldModelSpec::validate(self)
+    }
+}
+
+/// The spec JSON a plugin wrote, parsed and checked (sizes within bounds, spaces well formed).
+fn decode_spec<T: Spec>(bytes: &[u8], what: &str, plugin: &str) -> Result<T> {
+    let spec: T = parse_json(bytes, what, plugin)?;
+    spec.validate()
+        .map_err(|e| Error::Load(format!("plugin `{plugin}` returned an unusable {what}: {e}")))?;
+    Ok(spec)
 }
 
 /// A table entry that writes the instance to a path (`save`, `export`): it reads the instance
@@ -763,5 +794,58 @@ impl Drop for DynWorldModel {
         if let Some(d) = self.vt.destroy {
             unsafe { d(self.inst) }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wm_core::{DType, Space};
+
+    /// Corrupted spec JSON (sizes made huge, bytes overwritten, cut) is decoded or refused,
+    /// never a panic, and a spec whose sizes would not fit in memory is refused before the host
+    /// allocates for it.
+    #[test]
+    fn corrupted_specs_never_panic() {
+        let env = EnvSpec {
+            id: "carracing".into(),
+            observation_space: Space::uniform_box(&[96, 96, 3], DType::U8, 0.0, 255.0),
+            action_space: Space::discrete(5),
+            render_size: Some([96, 96]),
+            max_episode_steps: Some(1000),
+            deterministic: true,
+            metadata: Info::from_iter([("reward_threshold".to_string(), Json::from(900.0))]),
+        };
+        let policy = PolicySpec {
+            input_space: Space::uniform_box(&[64], DType::F32, f64::NEG_INFINITY, f64::INFINITY),
+            action_space: Space::MultiDiscrete { nvec: vec![3, 2] },
+        };
+        let wm = WorldModelSpec {
+            observation_space: Space::uniform_box(&[64, 64, 3], DType::U8, 0.0, 255.0),
+            action_space: Space::uniform_box(&[3], DType::F32, -1.0, 1.0),
+            latent_dim: 32,
+            state_dim: 512,
+            num_mixtures: 5,
+            feature_dim: 288,
+        };
+        let valid = vec![
+            serde_json::to_vec(&env).unwrap(),
+            serde_json::to_vec(&policy).unwrap(),
+            serde_json::to_vec(&wm).unwrap(),
+        ];
+        assert!(decode_spec::<EnvSpec>(&valid[0], "env spec", "t").is_ok());
+        let t = wm_core::mutate::fuzz("plugin spec JSON", &valid, 6_000, 51, |b| {
+            let e = decode_spec::<EnvSpec>(b, "env spec", "t").is_ok();
+            let p = decode_spec::<PolicySpec>(b, "policy spec", "t").is_ok();
+            let w = decode_spec::<WorldModelSpec>(b, "world-model spec", "t").is_ok();
+            e || p || w
+        });
+        assert!(t.refused > 2_000, "{t}");
+        let mut huge = env.clone();
+        huge.observation_space = Space::uniform_box(&[1 << 20, 1 << 20, 3], DType::U8, 0.0, 255.0);
+        let e = decode_spec::<EnvSpec>(&serde_json::to_vec(&huge).unwrap(), "env spec", "big")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("plugin `big`") && e.contains("elements"), "{e}");
     }
 }

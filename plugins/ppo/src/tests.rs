@@ -356,6 +356,41 @@ fn bad_checkpoints_are_refused() {
     assert!(names.iter().all(|n| !n.to_string_lossy().contains(".tmp")), "{names:?}");
 }
 
+/// Corrupted checkpoints (bytes overwritten, cut, inserted; sizes in the safetensors header
+/// made huge) load or are refused, never panic; a refused one leaves the policy as it was.
+#[test]
+fn corrupted_checkpoints_never_panic_and_change_nothing_when_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = PpoConfig {
+        hidden: vec![8],
+        ..PpoConfig::latent()
+    };
+    let space = || ctx(vector(2), Space::discrete(3));
+    let path = dir.path().join("policy.safetensors");
+    Ppo::new(Kind::Latent, cfg.clone(), &space())
+        .unwrap()
+        .save(&path)
+        .unwrap();
+    let valid = vec![std::fs::read(&path).unwrap()];
+    let mut q = Ppo::new(Kind::Latent, cfg, &ctx(vector(2), Space::discrete(3))).unwrap();
+    let x = Tensor::from_f32(&[2, 2], vec![0.3, -1.0, 2.0, 0.5]).unwrap();
+    let probe = |q: &mut Ppo| q.act(x.view(), ActMode::Deterministic).unwrap();
+    let mut before = probe(&mut q);
+    let file = dir.path().join("mutated.safetensors");
+    let t = wm_core::mutate::fuzz("ppo checkpoint", &valid, 1_500, 31, |b| {
+        std::fs::write(&file, b).unwrap();
+        let ok = q.load(&file).is_ok();
+        let now = probe(&mut q);
+        if ok {
+            before = now;
+        } else {
+            assert_eq!(now, before, "a refused checkpoint changed the policy");
+        }
+        ok
+    });
+    assert!(t.refused > 500 && t.accepted > 0, "{t}");
+}
+
 /// NaN in a rollout is an error naming the tensor, and the policy is unchanged.
 #[test]
 fn nan_rewards_are_refused() {

@@ -210,6 +210,33 @@ fn same_seed_same_model_and_checkpoints_round_trip() {
     assert!(b.encode(obs.view()).unwrap().bitwise_eq(&before));
 }
 
+/// Corrupted checkpoints (mostly in the safetensors header: sizes, offsets, names) load or
+/// are refused, never panic; a refused one leaves the model as it was.
+#[test]
+fn corrupted_checkpoints_never_panic_and_change_nothing_when_refused() {
+    let c = ctx(Space::discrete(3));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("world_model.safetensors");
+    VaeMdnRnn::new(small(), &c).unwrap().save(&path).unwrap();
+    let valid = vec![std::fs::read(&path).unwrap()];
+    let mut m = VaeMdnRnn::new(small(), &c).unwrap();
+    let obs = Tensor::from_u8(&[1, 64, 64, 3], disc_frames(1, 2)).unwrap();
+    let mut before = m.encode(obs.view()).unwrap();
+    let file = dir.path().join("mutated.safetensors");
+    let t = wm_core::mutate::fuzz("vae-mdnrnn checkpoint", &valid, 300, 41, |b| {
+        std::fs::write(&file, b).unwrap();
+        let ok = m.load(&file).is_ok();
+        let now = m.encode(obs.view()).unwrap();
+        if ok {
+            before = now;
+        } else {
+            assert!(now.bitwise_eq(&before), "a refused checkpoint changed the model");
+        }
+        ok
+    });
+    assert!(t.refused > 100, "{t}");
+}
+
 #[test]
 fn refuses_vector_observations() {
     let c = WorldModelContext {

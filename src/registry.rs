@@ -192,7 +192,21 @@ impl Entry {
             }) => f(config),
             Source::Dynamic(h) => h.create_env(config),
             Source::Deferred(d) => d.handle()?.create_env(config),
-            Source::Dream(r) => Ok(Box::new(crate::dream::DreamEnv::new(r, config)?)),
+            Source::Dream(r) => {
+                let cfg = crate::dream::DreamConfig::parse(config)?;
+                let (entry, base_cfg) = r
+                    .lookup(PluginKind::Env, &cfg.id, &cfg.base)
+                    .map_err(|e| e.in_section("base"))?;
+                let base = entry.make_env(&base_cfg).map_err(|e| e.in_section("base"))?;
+                let (wm, wm_cfg) = r
+                    .lookup(PluginKind::WorldModel, &cfg.world_model, &cfg.world_model_config)
+                    .map_err(|e| e.in_section("world_model_config"))?;
+                let dream = crate::dream::DreamEnv::new(cfg, base, |ctx| {
+                    wm.make_world_model(&wm_cfg, ctx)
+                        .map_err(|e| e.in_section("world_model_config"))
+                })?;
+                Ok(Box::new(dream))
+            }
             Source::Static(_) => Err(self.wrong_kind(PluginKind::Env)),
         }
     }

@@ -5,15 +5,14 @@
 //! a policy sees through the world model, `features(z, state)`, so a policy trained in the
 //! dream acts unchanged on the real env behind the same world model.
 
-use crate::registry::Registry;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use wm_core::plugin::{Json, parse_config};
 use wm_core::{
-    DType, Env, EnvExt, EnvSpec, Error, Info, PluginKind, Result, Space, Tensor, TensorView, TensorViewMut, Transition,
-    WorldModel, WorldModelContext,
+    DType, Env, EnvExt, EnvSpec, Error, Info, Result, Space, Tensor, TensorView, TensorViewMut, Transition, WorldModel,
+    WorldModelContext,
 };
 
 /// Configuration of a `dream:<env>` env (its `[env]` section).
@@ -48,6 +47,23 @@ pub struct DreamConfig {
     pub seed: u64,
 }
 
+impl DreamConfig {
+    /// Parses a `dream:` env's config (its `[env]` section) and checks it.
+    pub fn parse(config: &Json) -> Result<Self> {
+        let cfg: DreamConfig = parse_config(config)?;
+        if cfg.temperature.is_nan() || cfg.temperature <= 0.0 || cfg.max_steps == 0 {
+            return Err(Error::config(
+                "temperature",
+                "temperature must be > 0 and max_steps >= 1",
+            ));
+        }
+        if cfg.id.starts_with("dream:") {
+            return Err(Error::config("id", "a dream of a dream is not supported"));
+        }
+        Ok(cfg)
+    }
+}
+
 fn default_wm() -> String {
     "vae-mdnrnn".into()
 }
@@ -75,34 +91,21 @@ pub struct DreamEnv {
 }
 
 impl DreamEnv {
-    /// Builds the base env and the world model from `registry`.
-    pub fn new(registry: &Registry, config: &Json) -> Result<Self> {
-        let cfg: DreamConfig = parse_config(config)?;
-        if cfg.temperature.is_nan() || cfg.temperature <= 0.0 || cfg.max_steps == 0 {
-            return Err(Error::config(
-                "temperature",
-                "temperature must be > 0 and max_steps >= 1",
-            ));
-        }
-        if cfg.id.starts_with("dream:") {
-            return Err(Error::config("id", "a dream of a dream is not supported"));
-        }
-        let (entry, base_cfg) = registry
-            .lookup(PluginKind::Env, &cfg.id, &cfg.base)
-            .map_err(|e| e.in_section("base"))?;
-        let base = entry.make_env(&base_cfg).map_err(|e| e.in_section("base"))?;
+    /// The dream of `base` (the env `cfg.id` made with `cfg.base`) through the world model
+    /// that `world_model` makes for the base env's spaces; the checkpoint `cfg.checkpoint`, if
+    /// any, is loaded into it.
+    pub fn new(
+        cfg: DreamConfig,
+        base: Box<dyn Env>,
+        world_model: impl FnOnce(&WorldModelContext) -> Result<Box<dyn WorldModel>>,
+    ) -> Result<Self> {
         let base_spec = base.spec();
         let ctx = WorldModelContext {
             observation_space: base_spec.observation_space.clone(),
             action_space: base_spec.action_space.clone(),
             seed: cfg.seed,
         };
-        let (wentry, wcfg) = registry
-            .lookup(PluginKind::WorldModel, &cfg.world_model, &cfg.world_model_config)
-            .map_err(|e| e.in_section("world_model_config"))?;
-        let mut wm = wentry
-            .make_world_model(&wcfg, &ctx)
-            .map_err(|e| e.in_section("world_model_config"))?;
+        let mut wm = world_model(&ctx)?;
         if let Some(p) = &cfg.checkpoint {
             wm.load(p)?;
         }

@@ -14,9 +14,9 @@
 //! The export is written into a temporary directory beside `OUT` and renamed into place, so
 //! an existing `OUT` is never half replaced: it is refused unless `--overwrite`.
 
+use crate::agent::{Agent, make_envs};
 use crate::config::RunConfig;
 use crate::registry::Registry;
-use crate::train::{Agent, make_envs};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use wm_core::{ActMode, DType, Error, Result, Tensor, VecEnv};
@@ -216,7 +216,7 @@ fn record_trace(
         first.push(starts as u8);
         let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
         let out = agent.policy.act(x.view(), ActMode::Deterministic)?;
-        crate::rollout::check_act(&out, 1, &spec.action_space)?;
+        crate::agent::check_act(&out, 1, &spec.action_space)?;
         if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
             *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
         }
@@ -282,7 +282,7 @@ fn trace_bytes(tensors: &[(&str, &Tensor)]) -> Result<Vec<u8>> {
 /// directory under `checkpoints/` (`best`, `iter-NNNNNNNN`).
 pub fn checkpoint_dir(run_dir: &Path, name: &str) -> Result<PathBuf> {
     if name == "latest" {
-        return crate::train::latest_checkpoint(run_dir);
+        return crate::checkpoint::latest_checkpoint(run_dir);
     }
     let p = run_dir.join("checkpoints").join(name);
     if !crate::files::existing(&p, crate::files::POLICY).exists() {

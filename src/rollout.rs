@@ -13,12 +13,14 @@
 // Without the `zenoh` feature there are no workers, and the flat form is used by tests only.
 #![cfg_attr(not(feature = "zenoh"), allow(dead_code))]
 
-use crate::train::{Agent, EpisodeLog, copy_row, gather, reset_rows, stack};
+use crate::agent::{Agent, check_act, check_rows};
+use crate::checkpoint::EpisodeLog;
+use crate::rows::{copy_row, gather, reset_rows, stack};
 use indicatif::ProgressBar;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use wm_core::batch::rollout;
-use wm_core::{ActMode, ActOutput, Error, Result, Space, Tensor, TensorDict, VecEnv};
+use wm_core::{ActMode, Error, Result, Tensor, TensorDict, VecEnv};
 
 /// What one real rollout recorded besides the policy's batch, for imagination and the
 /// world-model update. Every list is empty when it was not kept.
@@ -183,51 +185,6 @@ pub(crate) fn collect(
         episodes,
         n,
     })
-}
-
-/// Checks a policy's answer for `n` inputs before the host uses it: actions of shape
-/// `[n, ...action]` and the action space's dtype, finite float actions, and one
-/// log-probability and value per input. A plugin that breaks this gets an error naming
-/// what it returned, instead of a panic deeper in the host.
-pub(crate) fn check_act(out: &ActOutput, n: usize, space: &Space) -> Result<()> {
-    let mut want = vec![n];
-    want.extend(space.shape());
-    if out.actions.shape() != want.as_slice() || out.actions.dtype() != space.dtype() {
-        return Err(Error::Shape(format!(
-            "the policy returned {} actions of shape {:?} for {n} inputs; the action space needs {} {want:?}",
-            out.actions.dtype(),
-            out.actions.shape(),
-            space.dtype()
-        )));
-    }
-    if let Some(v) = out.actions.as_f32()
-        && let Some(i) = v.iter().position(|x| !x.is_finite())
-    {
-        return Err(Error::InvalidValue(format!(
-            "the policy returned action element {i} = {} (NaN or infinite)",
-            v[i]
-        )));
-    }
-    if out.log_probs.len() != n || out.values.len() != n {
-        return Err(Error::Shape(format!(
-            "the policy returned {} log-probabilities and {} values for {n} inputs (one each per input)",
-            out.log_probs.len(),
-            out.values.len()
-        )));
-    }
-    Ok(())
-}
-
-/// Checks that a world model's output `t` for `n` rows is `[n, width]` f32.
-pub(crate) fn check_rows(t: &Tensor, n: usize, width: usize, what: &str) -> Result<()> {
-    if t.shape() != [n, width] || t.dtype() != wm_core::DType::F32 {
-        return Err(Error::Shape(format!(
-            "the world model returned {what} of {} {:?} for {n} rows; its spec says f32 [{n}, {width}]",
-            t.dtype(),
-            t.shape()
-        )));
-    }
-    Ok(())
 }
 
 /// A `[0, ...]` tensor with the row shape and dtype of a `[B, ...]` one.
@@ -530,7 +487,7 @@ mod tests {
             },
         )
         .unwrap();
-        let mut agent = crate::train::make_agent(&r, &mut config, venv.spec()).unwrap();
+        let mut agent = crate::agent::make_agent(&r, &mut config, venv.spec()).unwrap();
         let mut state = Some(agent.world_model.as_mut().unwrap().initial_state(n).unwrap());
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         collect(
@@ -662,7 +619,7 @@ mod plugin_output_tests {
     use super::*;
     use crate::registry::Registry;
     use rand::SeedableRng;
-    use wm_core::{Metrics, PluginKind, Policy, PolicySpec};
+    use wm_core::{ActOutput, Metrics, PluginKind, Policy, PolicySpec};
 
     /// A policy that answers with whatever it was built to: too few rows, NaN, too few values.
     struct Broken {
@@ -710,7 +667,7 @@ mod plugin_output_tests {
             let mut venv = VecEnv::new(envs, 1).unwrap();
             venv.reset(Some(0)).unwrap();
             let spec = venv.spec().clone();
-            let mut agent = crate::train::Agent {
+            let mut agent = crate::agent::Agent {
                 world_model: None,
                 policy: Box::new(Broken {
                     spec: PolicySpec {

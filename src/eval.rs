@@ -17,9 +17,10 @@
 //! `run.stall_steps` never applies here, and episodes run to the env's own end (carracing:
 //! 1000 frames or a finished lap).
 
+use crate::agent::{Agent, check_act, make_agent, make_envs};
 use crate::config::{Overrides, RunConfig};
 use crate::registry::Registry;
-use crate::train::{Agent, make_agent, make_envs, reset_rows};
+use crate::rows::reset_rows;
 use serde::Serialize;
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -278,7 +279,7 @@ pub fn agent_of(
 
 /// Evaluates the agent stored in `run_dir` (its latest checkpoint).
 pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<EvalReport> {
-    let ckpt = crate::train::latest_checkpoint(run_dir)?;
+    let ckpt = crate::checkpoint::latest_checkpoint(run_dir)?;
     eval_checkpoint(registry, run_dir, &ckpt, opts)
 }
 
@@ -377,7 +378,7 @@ pub fn play(
             spec.id
         )));
     }
-    let bar = crate::train::progress_bar(
+    let bar = crate::progress::progress_bar(
         opts.episodes as u64,
         opts.progress,
         "{spinner} eval [{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, ETA {eta}) {msg}",
@@ -398,7 +399,7 @@ pub fn play(
             ActMode::Deterministic
         };
         let out = agent.policy.act(x.view(), mode)?;
-        crate::rollout::check_act(&out, n, &spec.action_space)?;
+        check_act(&out, n, &spec.action_space)?;
         if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
             *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
         }
@@ -427,40 +428,9 @@ pub fn play(
     venv.close()?;
     if let Some(path) = &opts.record {
         let fps = spec.metadata.get("render_fps").and_then(|f| f.as_f64()).unwrap_or(20.0);
-        write_gif(path, &frames, (100.0 / fps).round().clamp(2.0, 100.0) as u16)?;
+        crate::pictures::write_gif(path, &frames, (100.0 / fps).round().clamp(2.0, 100.0) as u16)?;
     }
     Ok((returns, lengths))
-}
-
-/// Writes RGB `[h, w, 3]` frames as a looping GIF (`delay_cs` hundredths of a second per
-/// frame), atomically.
-pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
-    let first = frames.first().ok_or_else(|| Error::other("no frames to record"))?;
-    let (h, w) = match first.shape() {
-        [h, w, 3] => (*h, *w),
-        s => {
-            return Err(Error::Shape(format!("frames of shape {s:?}, expected [h, w, 3]")));
-        }
-    };
-    let (w16, h16) = (
-        u16::try_from(w).map_err(|_| Error::Shape("frame too wide for GIF".into()))?,
-        u16::try_from(h).map_err(|_| Error::Shape("frame too tall for GIF".into()))?,
-    );
-    let mut bytes = Vec::new();
-    {
-        let mut enc =
-            gif::Encoder::new(&mut bytes, w16, h16, &[]).map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
-        enc.set_repeat(gif::Repeat::Infinite)
-            .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
-        for f in frames {
-            let px = f.as_u8().ok_or_else(|| Error::Shape("frames must be u8".into()))?;
-            let mut frame = gif::Frame::from_rgb_speed(w16, h16, px, 10);
-            frame.delay = delay_cs;
-            enc.write_frame(&frame)
-                .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
-        }
-    }
-    wm_core::write_atomic(path, &bytes)
 }
 
 #[cfg(test)]

@@ -42,6 +42,15 @@ pub struct RunSection {
     pub rollout_steps: usize,
     /// Train the world model every this many iterations (0 = never). Default 1.
     pub world_model_every: usize,
+    /// World-model updates stop once the run has taken this many env steps (0 = never stop),
+    /// so the policy's inputs hold still for the rest of the run. Default 0.
+    pub world_model_until: u64,
+    /// Windows of the pretraining data (`<run>/pretrain/data`, or the `data` folder beside
+    /// `run.world_model_checkpoint`) mixed into each world-model update, per window of the
+    /// rollout: 1.0 trains on as many old windows as new ones, so the model keeps what the
+    /// Brownian episodes showed it (off the road, spins) while it learns the policy's frames.
+    /// Default 0 (the rollout alone).
+    pub world_model_replay: f64,
     /// Save checkpoints every this many iterations (and always at the end). Default 10.
     pub checkpoint_every: usize,
     /// Episodes averaged in the reported mean return. Default 100.
@@ -157,6 +166,8 @@ impl Default for RunSection {
             total_steps: 20_000,
             rollout_steps: 128,
             world_model_every: 1,
+            world_model_until: 0,
+            world_model_replay: 0.0,
             checkpoint_every: 10,
             return_window: 100,
             progress: true,
@@ -226,6 +237,12 @@ impl RunSection {
                     "must be a positive number of seconds",
                 ));
             }
+        }
+        if !(self.world_model_replay.is_finite() && self.world_model_replay >= 0.0) {
+            return Err(Error::config(
+                "run.world_model_replay",
+                "must be a number >= 0 (old windows per new window; 0 = none)",
+            ));
         }
         if !(0.0..=1.0).contains(&self.imagination_done_threshold) {
             return Err(Error::config("run.imagination_done_threshold", "must be in [0, 1]"));

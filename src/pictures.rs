@@ -141,3 +141,34 @@ mod tests {
         assert!(channels_last(&rgb).unwrap().bitwise_eq(&rgb));
     }
 }
+
+/// Writes RGB `[h, w, 3]` frames as a looping GIF (`delay_cs` hundredths of a second per
+/// frame), atomically.
+pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
+    let first = frames.first().ok_or_else(|| Error::other("no frames to record"))?;
+    let (h, w) = match first.shape() {
+        [h, w, 3] => (*h, *w),
+        s => {
+            return Err(Error::Shape(format!("frames of shape {s:?}, expected [h, w, 3]")));
+        }
+    };
+    let (w16, h16) = (
+        u16::try_from(w).map_err(|_| Error::Shape("frame too wide for GIF".into()))?,
+        u16::try_from(h).map_err(|_| Error::Shape("frame too tall for GIF".into()))?,
+    );
+    let mut bytes = Vec::new();
+    {
+        let mut enc =
+            gif::Encoder::new(&mut bytes, w16, h16, &[]).map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
+        enc.set_repeat(gif::Repeat::Infinite)
+            .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
+        for f in frames {
+            let px = f.as_u8().ok_or_else(|| Error::Shape("frames must be u8".into()))?;
+            let mut frame = gif::Frame::from_rgb_speed(w16, h16, px, 10);
+            frame.delay = delay_cs;
+            enc.write_frame(&frame)
+                .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
+        }
+    }
+    wm_core::write_atomic(path, &bytes)
+}

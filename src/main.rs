@@ -435,12 +435,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let overrides = a.overrides();
             let mut config = RunConfig::load(a.config.as_deref(), &overrides)?;
             let r = registry()?;
-            wmrun::train::build(&r, &mut config, 1)?;
+            wmrun::agent::build(&r, &mut config, 1)?;
             // Say where the defaults came from, so the preset file can be read and copied.
             let preset = wmrun::presets::file(&config.env.name, &config.policy.name, &config.run.preset)?;
             match preset {
                 Some((file, _)) if config.run.presets => println!(
-                    "# The resolved config: your settings over the preset core/cli/presets/{file}\n\
+                    "# The resolved config: your settings over the preset src/presets/{file}\n\
                      # (`--preset {}`; `--set run.presets=false` leaves it out) over each plugin's defaults.",
                     config.run.preset
                 ),

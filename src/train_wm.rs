@@ -378,5 +378,5 @@ fn draw_dream(wm: &mut dyn WorldModel, heldout: &[Episode], path: &Path) -> Resu
         state = p.state;
         z = p.mixture.mean()?;
     }
-    crate::eval::write_gif(path, &frames, 6)
+    crate::pictures::write_gif(path, &frames, 6)
 }

@@ -1,6 +1,6 @@
 //! Presets: the settings a policy (and env) are meant to run with, applied under the user's
 //! config (every key the user sets wins; `run.presets = false` turns them off). They are
-//! TOML files in `core/cli/presets/`, compiled in, that anyone can read and copy; `wmrun
+//! TOML files in `src/presets/`, compiled in, that anyone can read and copy; `wmrun
 //! config` prints the resolved result, so nothing here is hidden.
 //!
 //! `run.preset` (or `--preset NAME`) picks one of two:
@@ -42,22 +42,22 @@ pub fn file(env: &str, policy: &str, name: &str) -> Result<Option<(&'static str,
     Ok(match (env, policy) {
         ("carracing", "ppo-latent") if paper => Some((
             "carracing-ppo-latent-paper.toml",
-            include_str!("../presets/carracing-ppo-latent-paper.toml"),
+            include_str!("presets/carracing-ppo-latent-paper.toml"),
         )),
         ("carracing", "ppo-latent") => Some((
             "carracing-ppo-latent.toml",
-            include_str!("../presets/carracing-ppo-latent.toml"),
+            include_str!("presets/carracing-ppo-latent.toml"),
         )),
         ("carracing", "ppo-pixels") if paper => Some((
             "carracing-ppo-pixels-paper.toml",
-            include_str!("../presets/carracing-ppo-pixels-paper.toml"),
+            include_str!("presets/carracing-ppo-pixels-paper.toml"),
         )),
         ("carracing", "ppo-pixels") => Some((
             "carracing-ppo-pixels.toml",
-            include_str!("../presets/carracing-ppo-pixels.toml"),
+            include_str!("presets/carracing-ppo-pixels.toml"),
         )),
         (e, "ppo-latent" | "ppo-pixels") if e.starts_with("gym:CarRacing") => {
-            Some(("car-ppo-paper.toml", include_str!("../presets/car-ppo-paper.toml")))
+            Some(("car-ppo-paper.toml", include_str!("presets/car-ppo-paper.toml")))
         }
         _ => None,
     })

@@ -22,9 +22,9 @@
 //! last checkpoint stays and `wmrun train --resume` continues. Workers exit when the
 //! learner says the run is over, or with an error when it is gone for their `--timeout`.
 
+use crate::agent::Agent;
 use crate::registry::Registry;
 use crate::rollout::Rollout;
-use crate::train::Agent;
 use clap::Args;
 use indicatif::ProgressBar;
 use std::path::PathBuf;
@@ -301,8 +301,9 @@ pub fn worker_seed(seed: u64, index: u32) -> u64 {
 /// over.
 #[cfg(feature = "zenoh")]
 pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
+    use crate::agent::{make_agent, training_envs};
     use crate::config::{Overrides, RunConfig};
-    use crate::train::{make_agent, progress_bar, training_envs};
+    use crate::progress::progress_bar;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use std::time::Duration;
