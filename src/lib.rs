@@ -6,6 +6,7 @@
 //! and the command-line interface in `main.rs`. The interfaces themselves live in `wm-core`
 //! and the C ABI in `wm-abi`.
 
+#![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod agent;

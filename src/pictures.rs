@@ -114,34 +114,6 @@ pub fn two_rows(top: &[Tensor], bottom: &[Tensor], scale: usize) -> Result<Canva
     Ok(c)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn channels_first_frames_are_drawn_like_channels_last_ones() {
-        // Two gray channels of 2x20 pixels, channels first, with distinct values.
-        let chw: Vec<u8> = (0..2 * 2 * 20).map(|i| i as u8).collect();
-        let t = Tensor::from_u8(&[2, 2, 20], chw.clone()).unwrap();
-        let hwc = channels_last(&t).unwrap();
-        assert_eq!(hwc.shape(), [2, 20, 2]);
-        let v = hwc.as_u8().unwrap();
-        // Pixel (y 1, x 3), channel 1 is chw[(1 * 2 + 1) * 20 + 3].
-        assert_eq!(v[(20 + 3) * 2 + 1], chw[(2 + 1) * 20 + 3]);
-        let mut a = Canvas::new(24, 4, [0, 0, 0]);
-        let mut b = Canvas::new(24, 4, [0, 0, 0]);
-        a.paste(&t, 1, 1, 1).unwrap();
-        b.paste(&hwc, 1, 1, 1).unwrap();
-        assert_eq!(a.px, b.px);
-        // Two stacked gray frames: the newest (last) channel, gray.
-        let px = a.px[(a.w + 1 + 3) * 3..][..3].to_vec();
-        assert_eq!(px, vec![chw[2 * 20 + 3]; 3]);
-        // An RGB frame [h, w, 3] is left alone.
-        let rgb = Tensor::from_u8(&[20, 20, 3], vec![7; 1200]).unwrap();
-        assert!(channels_last(&rgb).unwrap().bitwise_eq(&rgb));
-    }
-}
-
 /// Writes RGB `[h, w, 3]` frames as a looping GIF (`delay_cs` hundredths of a second per
 /// frame), atomically.
 pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
@@ -171,4 +143,32 @@ pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
         }
     }
     wm_core::write_atomic(path, &bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channels_first_frames_are_drawn_like_channels_last_ones() {
+        // Two gray channels of 2x20 pixels, channels first, with distinct values.
+        let chw: Vec<u8> = (0..2 * 2 * 20).map(|i| i as u8).collect();
+        let t = Tensor::from_u8(&[2, 2, 20], chw.clone()).unwrap();
+        let hwc = channels_last(&t).unwrap();
+        assert_eq!(hwc.shape(), [2, 20, 2]);
+        let v = hwc.as_u8().unwrap();
+        // Pixel (y 1, x 3), channel 1 is chw[(1 * 2 + 1) * 20 + 3].
+        assert_eq!(v[(20 + 3) * 2 + 1], chw[(2 + 1) * 20 + 3]);
+        let mut a = Canvas::new(24, 4, [0, 0, 0]);
+        let mut b = Canvas::new(24, 4, [0, 0, 0]);
+        a.paste(&t, 1, 1, 1).unwrap();
+        b.paste(&hwc, 1, 1, 1).unwrap();
+        assert_eq!(a.px, b.px);
+        // Two stacked gray frames: the newest (last) channel, gray.
+        let px = a.px[(a.w + 1 + 3) * 3..][..3].to_vec();
+        assert_eq!(px, vec![chw[2 * 20 + 3]; 3]);
+        // An RGB frame [h, w, 3] is left alone.
+        let rgb = Tensor::from_u8(&[20, 20, 3], vec![7; 1200]).unwrap();
+        assert!(channels_last(&rgb).unwrap().bitwise_eq(&rgb));
+    }
 }

@@ -21,11 +21,13 @@ use wm_core::{Error, Result};
 pub const NAMES: [&str; 2] = ["driving", "paper"];
 
 /// The run keys that only make sense with the preset's world model.
-const WORLD_MODEL_KEYS: [&str; 6] = [
+const WORLD_MODEL_KEYS: [&str; 8] = [
     "pretrain_episodes",
     "pretrain_vae_epochs",
     "pretrain_rnn_epochs",
     "world_model_every",
+    "world_model_until",
+    "world_model_replay",
     "imagination",
     "world_model_seq_len",
 ];
@@ -130,7 +132,8 @@ mod tests {
         assert_eq!(wm.name, "vae-mdnrnn");
         assert_eq!(wm.config["features"], "z_h");
         assert!(!c.run.imagination);
-        assert_eq!(c.run.world_model_every, 0);
+        assert_eq!(c.run.world_model_every, 5);
+        assert_eq!(c.run.world_model_replay, 1.0);
         assert_eq!(c.run.pretrain_episodes, 60);
         assert_eq!(c.run.stall_steps, 25);
         assert_eq!(c.env.config["frame_skip"], 4);

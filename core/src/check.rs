@@ -436,6 +436,51 @@ pub fn default_world_model_spaces() -> Vec<(Space, Space)> {
     v
 }
 
+/// The conformance test of a policy plugin in one call: [`check_policy`] in every pair of
+/// [`default_spaces`] (seed 0) on the policies `make` builds for that context; panics with
+/// the report of the first that fails.
+pub fn assert_policy_conforms(name: &str, make: impl Fn(&PolicyContext) -> Result<Box<dyn Policy>>) {
+    for (input_space, action_space) in default_spaces() {
+        let ctx = PolicyContext {
+            input_space,
+            action_space,
+            seed: 0,
+            planned_updates: None,
+        };
+        let report = check_policy(name, &ctx, &mut || make(&ctx));
+        assert!(report.passed(), "{report}");
+    }
+}
+
+/// The conformance test of a world-model plugin in one call: [`check_world_model`] in every
+/// pair of `spaces` (seed 0) on the models `make` builds; panics with the report of the first
+/// that fails (spaces the model refuses as unsupported are skipped).
+pub fn assert_world_model_conforms(
+    name: &str,
+    spaces: Vec<(Space, Space)>,
+    make: impl Fn(&WorldModelContext) -> Result<Box<dyn WorldModel>>,
+) {
+    for (observation_space, action_space) in spaces {
+        let ctx = WorldModelContext {
+            observation_space,
+            action_space,
+            seed: 0,
+        };
+        let report = check_world_model(name, &ctx, &mut || make(&ctx));
+        assert!(report.passed(), "{report}");
+    }
+}
+
+/// The conformance test of an env plugin in one call: [`check_env`] with the default options
+/// on the env `make` builds from each of `configs`; panics with the config and report of the
+/// first that fails.
+pub fn assert_env_conforms(name: &str, configs: &[crate::Json], make: impl Fn(&crate::Json) -> Result<Box<dyn Env>>) {
+    for cfg in configs {
+        let report = check_env(name, &mut || make(cfg), &EnvCheckOptions::default());
+        assert!(report.passed(), "{cfg}: {report}");
+    }
+}
+
 impl CheckReport {
     /// True when nothing was checked because the plugin refused the spaces as unsupported.
     pub fn unsupported(&self) -> bool {

@@ -1,4 +1,8 @@
 //! Conversions between wm-core types and the C structs, used by both sides of the boundary.
+//!
+//! Its `unsafe` blocks rely on the crate's invariant (A3): a view built from a C struct is
+//! read within the length the struct declares, only for the duration of the call that
+//! received it, and sinks copy what they are given into memory Rust owns.
 
 use crate::ffi::{WmBytes, WmNamedTensor, WmSink, WmTensor, WmTensorSink};
 use std::ffi::c_void;

@@ -1,6 +1,10 @@
 //! The plugin side of the ABI: turns a `&'static [StaticPlugin]` into a `WmLibrary` whose
 //! functions catch every panic, poison the instance that panicked, and translate errors into
 //! status codes. Plugin authors reach it only through [`crate::export_plugins!`].
+//!
+//! Its `unsafe` blocks rely on the crate's invariants (A3: what the host passes lives for the
+//! call; A4: an instance is used by one thread at a time; A5: every call runs inside
+//! `catch_unwind`), see the crate documentation.
 
 use crate::conv::{dict_from_ffi, json_arg, path_arg, sink_tensor, sink_write, view, view_mut};
 use crate::ffi::*;

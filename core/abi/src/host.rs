@@ -48,7 +48,7 @@ pub struct PluginHandle {
     vtable: *const c_void,
 }
 
-// SAFETY: the pointers are to immutable data of a library kept loaded by `lib`.
+// SAFETY (A1): the pointers are to immutable data of a library kept loaded by `lib`.
 unsafe impl Send for PluginHandle {}
 unsafe impl Sync for PluginHandle {}
 
@@ -63,6 +63,7 @@ unsafe fn read_table<T: Copy>(ptr: *const c_void) -> std::result::Result<T, Stri
     if !(ptr as usize).is_multiple_of(std::mem::align_of::<usize>()) {
         return Err(format!("the table at {ptr:p} is not aligned to {word} bytes"));
     }
+    // SAFETY (A2): non-null and aligned (checked above); the first field is the size.
     let size = unsafe { *(ptr as *const usize) };
     if size < word || !size.is_multiple_of(word) {
         return Err(format!(
@@ -71,6 +72,7 @@ unsafe fn read_table<T: Copy>(ptr: *const c_void) -> std::result::Result<T, Stri
     }
     let mut out = std::mem::MaybeUninit::<T>::zeroed();
     let n = size.min(std::mem::size_of::<T>());
+    // SAFETY (A2): at most `size` bytes the plugin declared, into a zeroed `T`.
     unsafe {
         std::ptr::copy_nonoverlapping(ptr as *const u8, out.as_mut_ptr() as *mut u8, n);
         // Every field is a usize or an Option of a function pointer, for which zero is valid.
@@ -82,6 +84,7 @@ unsafe fn c_str(p: *const c_char, what: &str) -> Result<String> {
     if p.is_null() {
         return Err(Error::Load(format!("plugin {what} is a null pointer")));
     }
+    // SAFETY (A6): non-null (checked above) and NUL-terminated by the header's contract.
     Ok(unsafe { CStr::from_ptr(p) }.to_string_lossy().into_owned())
 }
 
@@ -103,7 +106,8 @@ pub fn load_library(path: &Path) -> Result<Vec<PluginHandle>> {
         )));
     }
     use libloading::os::unix::{RTLD_LOCAL, RTLD_NOW};
-    // SAFETY: loading a library runs its initialisers; that is the contract of a plugin.
+    // SAFETY (A1): loading a library runs its initialisers, which is the contract of a
+    // plugin; RTLD_NODELETE keeps it mapped.
     let lib = unsafe { libloading::os::unix::Library::open(Some(path), RTLD_NOW | RTLD_LOCAL | RTLD_NODELETE) }.map_err(|e| {
         Error::Load(format!("{} could not be loaded as a shared library ({e}); a plugin is a .so built as a cdylib or from C with -shared -fPIC", path.display()))
     })?;
@@ -358,6 +362,8 @@ impl PluginHandle {
 trait Poisonable {
     fn poisoned(&mut self) -> &mut Option<String>;
 
+    /// Every call into an instance goes through here (A3, A4: `&mut self`, and the sink
+    /// lives for the call).
     fn call(&mut self, f: impl FnOnce(*const WmSink) -> i32) -> Result<()> {
         if let Some(first) = self.poisoned() {
             return Err(Error::Poisoned(first.clone()));
@@ -470,7 +476,8 @@ struct DynEnv {
     spec: Option<EnvSpec>,
 }
 
-// SAFETY: the Env contract requires instances to be usable from any one thread at a time.
+// SAFETY (A4): the Env contract makes an instance usable from any one thread at a time, and
+// the wrapper is used through `&mut self` only.
 unsafe impl Send for DynEnv {}
 
 impl Poisonable for DynEnv {
@@ -560,7 +567,7 @@ struct DynPolicy {
     spec: Option<PolicySpec>,
 }
 
-// SAFETY: as for DynEnv.
+// SAFETY (A4): as for DynEnv.
 unsafe impl Send for DynPolicy {}
 
 impl Poisonable for DynPolicy {
@@ -656,7 +663,7 @@ struct DynWorldModel {
     spec: Option<WorldModelSpec>,
 }
 
-// SAFETY: as for DynEnv.
+// SAFETY (A4): as for DynEnv.
 unsafe impl Send for DynWorldModel {}
 
 impl Poisonable for DynWorldModel {

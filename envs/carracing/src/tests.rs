@@ -1,7 +1,7 @@
 //! Env-level tests: conformance, rewards, episode ends, observations.
 
 use super::*;
-use wm_core::check::{EnvCheckOptions, check_env};
+use wm_core::check::assert_env_conforms;
 use wm_core::{EnvExt, Tensor};
 
 fn env_with(cfg: serde_json::Value) -> CarRacing {
@@ -22,7 +22,7 @@ fn visit(env: &mut CarRacing, i: usize) -> Transition {
 
 #[test]
 fn passes_the_conformance_suite() {
-    for cfg in [
+    let configs = [
         serde_json::json!({}),
         serde_json::json!({"continuous": false, "max_steps": 300}),
         serde_json::json!({"observation": "vector", "frame_stack": 2}),
@@ -30,10 +30,8 @@ fn passes_the_conformance_suite() {
                            "frame_skip": 2, "max_steps": 300}),
         serde_json::json!({"domain_randomize": true, "max_steps": 300,
                            "render_mode_full_track": true, "render_size": [120, 160]}),
-    ] {
-        let report = check_env("carracing", &mut || make(&cfg), &EnvCheckOptions::default());
-        assert!(report.passed(), "{cfg}: {report}");
-    }
+    ];
+    assert_env_conforms("carracing", &configs, make);
 }
 
 #[test]

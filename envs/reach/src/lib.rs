@@ -276,19 +276,17 @@ pub const PLUGINS: &[StaticPlugin] = &[StaticPlugin {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wm_core::check::{EnvCheckOptions, check_env};
+    use wm_core::check::assert_env_conforms;
     use wm_core::{EnvExt, Tensor};
 
     #[test]
     fn passes_the_conformance_suite_in_every_mode() {
-        for cfg in [
+        let configs = [
             serde_json::json!({}),
             serde_json::json!({"discrete": true}),
             serde_json::json!({"observation": "pixels", "pixel_size": 16}),
-        ] {
-            let report = check_env("reach", &mut || make(&cfg), &EnvCheckOptions::default());
-            assert!(report.passed(), "{report}");
-        }
+        ];
+        assert_env_conforms("reach", &configs, make);
     }
 
     #[test]

@@ -993,6 +993,7 @@ mod tests {
     fn random_bytes_never_panic() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let valid: Vec<Vec<u8>> = samples().iter().map(encode).collect();
+        let mut accepted = 0;
         for i in 0..20_000 {
             let mut b = if i % 2 == 0 {
                 (0..rng.random_range(0..96)).map(|_| rng.random()).collect()
@@ -1005,7 +1006,13 @@ mod tests {
                     b[k] = rng.random();
                 }
             }
-            let _ = decode(&b);
+            if decode(&b).is_ok() {
+                accepted += 1;
+            }
         }
+        eprintln!(
+            "fuzz learner/worker messages: 20000 inputs, {accepted} accepted, {} refused, none panicked",
+            20_000 - accepted
+        );
     }
 }

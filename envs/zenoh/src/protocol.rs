@@ -1268,6 +1268,7 @@ mod tests {
                 }
             }
         }
+        eprintln!("fuzz zenoh protocol: 200000 inputs, {decoded} accepted, {rejected} refused, none panicked");
         assert!(
             decoded > 100 && rejected > 100_000,
             "{decoded} decoded, {rejected} rejected"

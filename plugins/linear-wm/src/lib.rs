@@ -460,7 +460,7 @@ pub const PLUGINS: &[StaticPlugin] = &[StaticPlugin {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wm_core::check::{check_world_model, default_spaces};
+    use wm_core::check::{assert_world_model_conforms, default_spaces};
 
     fn ctx() -> WorldModelContext {
         WorldModelContext {
@@ -472,15 +472,7 @@ mod tests {
 
     #[test]
     fn passes_the_conformance_suite() {
-        for (observation_space, action_space) in default_spaces() {
-            let c = WorldModelContext {
-                observation_space,
-                action_space,
-                seed: 0,
-            };
-            let report = check_world_model("linear", &c, &mut || make(&Json::Null, &c));
-            assert!(report.passed(), "{report}");
-        }
+        assert_world_model_conforms("linear", default_spaces(), |c| make(&Json::Null, c));
     }
 
     #[test]

@@ -469,11 +469,7 @@ fn fast_and_candle_kernels_agree() {
 /// The conformance suite on both policies (ppo-pixels on small frames).
 #[test]
 fn conformance() {
-    for (input, action) in check::default_spaces() {
-        let c = ctx(input, action);
-        let report = check::check_policy("ppo-latent", &c, &mut || make_latent(&Json::Null, &c));
-        assert!(report.passed(), "{report}");
-    }
+    check::assert_policy_conforms("ppo-latent", |c| make_latent(&Json::Null, c));
     let small = serde_json::json!({"conv_kernels": [3], "conv_strides": [2], "conv_channels": [4], "hidden": [8]});
     for action in [Space::uniform_box(&[2], DType::F32, -1.0, 1.0), Space::discrete(4)] {
         let c = ctx(Space::uniform_box(&[12, 12, 3], DType::U8, 0.0, 255.0), action);

@@ -201,20 +201,11 @@ pub const PLUGIN: StaticPlugin = StaticPlugin {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wm_core::check::{check_policy, default_spaces};
+    use wm_core::check::assert_policy_conforms;
 
     #[test]
     fn passes_the_conformance_suite() {
-        for (input_space, action_space) in default_spaces() {
-            let ctx = PolicyContext {
-                input_space,
-                action_space,
-                seed: 0,
-                planned_updates: None,
-            };
-            let report = check_policy("brownian", &ctx, &mut || make(&Json::Null, &ctx));
-            assert!(report.passed(), "{report}");
-        }
+        assert_policy_conforms("brownian", |ctx| make(&Json::Null, ctx));
     }
 
     #[test]
