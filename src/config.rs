@@ -128,6 +128,10 @@ pub struct WorkersSection {
     pub connect: Vec<String>,
     /// A zenoh config file (JSON5). Default none.
     pub zenoh_config: Option<String>,
+    /// A file holding the deployment's shared secret, which the workers hold too
+    /// (docs/PROTOCOL.md, "Sessions"): only workers that prove it can join. Default none:
+    /// the `WMRUN_ZENOH_SECRET` variable, or no secret.
+    pub secret_file: Option<String>,
     /// Once one worker's rollout is in, seconds to wait for the others before learning
     /// from those that came (the rest are logged as missing). Default 60.
     pub timeout_s: f64,
@@ -148,6 +152,7 @@ impl Default for WorkersSection {
             listen: vec![],
             connect: vec![],
             zenoh_config: None,
+            secret_file: None,
             timeout_s: 60.0,
             wait_s: 600.0,
             max_staleness: 0,

@@ -33,6 +33,11 @@ pub struct ServeArgs {
     /// `--connect` override its endpoints.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// A file holding the deployment's shared secret: only agents that prove it can open the
+    /// simulator (docs/PROTOCOL.md, "Sessions"). Default: the `WMRUN_ZENOH_SECRET`
+    /// variable, or none.
+    #[arg(long = "zenoh-secret-file", value_name = "FILE")]
+    pub zenoh_secret_file: Option<PathBuf>,
     /// `lockstep` (agents send reset and step requests; what training uses) or `streaming`
     /// (the simulator steps at `--rate` with the latest action it received).
     #[arg(long, default_value = "lockstep")]
@@ -90,6 +95,7 @@ pub fn serve(registry: &Registry, a: ServeArgs) -> Result<ExitCode> {
         zenoh_config: a.zenoh_config.clone(),
         listen: (!a.listen.is_empty()).then(|| a.listen.clone()),
         connect: (!a.connect.is_empty()).then(|| a.connect.clone()),
+        secret_file: a.zenoh_secret_file.clone(),
     };
     opts.mode = mode;
     opts.rate_hz = a.rate;

@@ -44,6 +44,10 @@ pub struct WorkerArgs {
     /// A zenoh config file (JSON5); `--connect` overrides its endpoints.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// A file holding the deployment's shared secret (the learner's `run.workers.secret_file`);
+    /// default: the `WMRUN_ZENOH_SECRET` variable, or none.
+    #[arg(long = "zenoh-secret-file", value_name = "FILE")]
+    pub zenoh_secret_file: Option<PathBuf>,
     /// Seconds to wait for the learner (to join, and for each new version of the weights).
     #[arg(long, default_value_t = 600.0)]
     pub timeout: f64,
@@ -53,6 +57,39 @@ pub struct WorkerArgs {
     /// Show a progress bar.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub progress: bool,
+    /// Run the learner's config even when it makes this worker load code from paths it names
+    /// (a `gym:` env's `sys_path` or `python`). Without it such a config is refused: a peer
+    /// posing as the learner must not choose code for this machine to run.
+    #[arg(long, default_value_t = false)]
+    pub trust_learner_code: bool,
+}
+
+/// The env config keys of a learner's config that make a worker load code from paths the
+/// config names; `Err` names them unless the worker trusts the learner.
+#[cfg_attr(not(feature = "zenoh"), allow(dead_code))]
+fn check_learner_code(env: &crate::config::PluginSection, trusted: bool) -> Result<()> {
+    let set: Vec<&str> = ["sys_path", "python"]
+        .into_iter()
+        .filter(|k| match env.config.get(*k) {
+            None | Some(serde_json::Value::Null) => false,
+            Some(serde_json::Value::Array(a)) => !a.is_empty(),
+            Some(serde_json::Value::String(s)) => !s.is_empty(),
+            Some(_) => true,
+        })
+        .collect();
+    if set.is_empty() || trusted {
+        return Ok(());
+    }
+    Err(wm_core::Error::config(
+        "--trust-learner-code",
+        format!(
+            "the learner's config sets env.{} for `{}`, which would make this worker import Python from paths the \
+             learner names; start the worker with --trust-learner-code if you trust that learner (and use a shared \
+             secret, docs/PROTOCOL.md \"Threat model\")",
+            set.join(" and env."),
+            env.name
+        ),
+    ))
 }
 
 /// The learner's link to its workers (see the module docs).
@@ -88,6 +125,7 @@ impl Remote {
             zenoh_config: w.zenoh_config.as_ref().map(PathBuf::from),
             listen: (!w.listen.is_empty()).then(|| w.listen.clone()),
             connect: (!w.connect.is_empty()).then(|| w.connect.clone()),
+            secret_file: w.secret_file.as_ref().map(PathBuf::from),
         };
         let learner = wm_env_zenoh::learn::Learner::start(&net, &w.name, w.count, config, seed_base)
             .map_err(|e| e.in_section("run.workers"))?;
@@ -322,12 +360,14 @@ pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
         } else {
             a.connect.clone()
         }),
+        secret_file: a.zenoh_secret_file.clone(),
     };
     let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
     let me = format!("{}:{}", host.trim(), std::process::id());
     let (link, welcome) = WorkerLink::join(&net, &a.learner, &me, Duration::from_secs_f64(a.timeout))?;
     let mut config = RunConfig::from_toml_str(&welcome.config, &Overrides::default())
         .map_err(|e| Error::other(format!("the learner's config does not load here: {e}")))?;
+    check_learner_code(&config.env, a.trust_learner_code)?;
     let (index, workers) = (welcome.index, welcome.workers.max(1) as usize);
     let m = config.run.num_envs / workers;
     if m == 0 {
@@ -423,4 +463,28 @@ pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
     let _ = venv.close();
     eprintln!("worker {index}: {why}");
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::PluginSection;
+
+    #[test]
+    fn a_learner_config_that_loads_code_needs_trust() {
+        let env = |config: serde_json::Value| PluginSection {
+            name: "gym:CarRacing-v3".into(),
+            config,
+        };
+        assert!(check_learner_code(&env(serde_json::json!({"sys_path": []})), false).is_ok());
+        let e = check_learner_code(&env(serde_json::json!({"sys_path": ["/tmp/x"]})), false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("env.sys_path") && e.contains("--trust-learner-code"), "{e}");
+        let e = check_learner_code(&env(serde_json::json!({"python": "/opt/py"})), false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("env.python"), "{e}");
+        assert!(check_learner_code(&env(serde_json::json!({"sys_path": ["/tmp/x"]})), true).is_ok());
+    }
 }

@@ -1,8 +1,9 @@
 //! Simulators over zenoh, end to end across processes: `wmrun serve` checked by `wmrun check
 //! zenoh:NAME`, the busy rule between processes, and the Python reference simulator
-//! (examples/python-sim) checked, trained against, killed and restarted mid-run, fed bad bytes,
-//! and streaming. Every test uses its own loopback ports; every wait has a timeout and every
-//! child process is killed when its test ends.
+//! (examples/python-sim) checked, trained against, killed and restarted mid-run, fed bad bytes
+//! and requests outside its owner's session, opened with a shared secret, and streaming. Every
+//! test uses its own loopback ports; every wait has a timeout and every child process is killed
+//! when its test ends.
 
 #![cfg(feature = "zenoh")]
 
@@ -14,7 +15,9 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use wm_core::EnvExt;
+use wm_env_zenoh::auth::{Handshake, SessionKey};
 use wm_env_zenoh::protocol::{self, Body, ErrorCode, Limits};
+use wm_env_zenoh::server::SIM_LABEL;
 use wm_env_zenoh::zenoh::Wait;
 use wm_env_zenoh::{Agent, NetConfig, RemoteEnv, StreamClient, ZenohEnvConfig};
 
@@ -225,9 +228,15 @@ fn the_python_simulator_passes_the_conformance_suite_and_rejects_bad_bytes() {
             assert!(Instant::now() < deadline, "the Python simulator did not answer");
         }
     };
-    let (code, m) = ask("spec", protocol::encode_with_version(2, 1, 9, &Body::SpecRequest));
+    let (theirs, ours) = (protocol::VERSION + 1, protocol::VERSION);
+    let (code, m) = ask(
+        "spec",
+        protocol::encode_with_version(theirs, 1, 9, &Body::SpecRequest, None),
+    );
     assert!(
-        code == ErrorCode::Version && m.contains("version 2") && m.contains("version 1"),
+        code == ErrorCode::Version
+            && m.contains(&format!("version {theirs}"))
+            && m.contains(&format!("version {ours}")),
         "{m}"
     );
     let (code, m) = ask("step", b"not a wmrun message at all".to_vec());
@@ -258,6 +267,98 @@ fn the_python_simulator_passes_the_conformance_suite_and_rejects_bad_bytes() {
     }
     assert_eq!(obs.shape(), [96, 96, 3]);
     assert_eq!(agent.topic_requests(), 3);
+
+    // Under the owner's agent id but outside its session: a step not sealed, one sealed with
+    // another key, and an open are refused; the owner's session goes on.
+    let owner = agent.id();
+    let gas = wm_core::Tensor::vector(vec![0.0, 1.0, 0.0]);
+    let raw_step = |seq: u64, key: Option<&SessionKey>| {
+        protocol::encode_sealed(
+            seq,
+            owner,
+            &Body::Step {
+                episode: 1,
+                action: protocol::WireTensor::View(gas.view()),
+            },
+            key,
+        )
+    };
+    let (code, m) = ask("step", raw_step(1 << 40, None));
+    assert!(code == ErrorCode::Unauthenticated && m.contains("not sealed"), "{m}");
+    let hs = Handshake {
+        secret: None,
+        label: SIM_LABEL,
+        context: "it-py-check",
+        id: owner,
+    };
+    let (_, other_key) = hs.accept(&hs.hello());
+    let (code, m) = ask("step", raw_step((1 << 40) + 1, Some(&other_key)));
+    assert!(code == ErrorCode::Unauthenticated && m.contains("tag"), "{m}");
+    let open = Body::Open {
+        name: "an impostor".into(),
+        hello: hs.hello(),
+    };
+    let (code, m) = ask("open", protocol::encode((1 << 40) + 2, owner, &open));
+    assert!(code == ErrorCode::Busy && m.contains("busy"), "{m}");
+    env.step_owned(&gas).unwrap();
+}
+
+#[test]
+fn the_python_simulator_with_a_shared_secret_opens_only_for_agents_that_hold_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let write = |name: &str, secret: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, secret).unwrap();
+        p
+    };
+    let good = write("good", "a shared secret of the deployment\n");
+    let other = write("other", "another secret, just as long");
+    let _sim = python_sim(
+        "it-py-secret",
+        17506,
+        &["--no-render", "--zenoh-secret-file", good.to_str().unwrap()],
+    );
+    let cfg = |secret: Option<&std::path::Path>| ZenohEnvConfig {
+        id: "it-py-secret".into(),
+        connect: Some(vec![endpoint(17506)]),
+        zenoh_secret_file: secret.map(|p| p.to_path_buf()),
+        ..Default::default()
+    };
+    // Its spec says it needs a secret: an agent without one fails naming the key.
+    let e = RemoteEnv::new(cfg(None)).unwrap_err().to_string();
+    assert!(
+        e.contains("requires the deployment's shared secret") && e.contains("zenoh_secret_file"),
+        "{e}"
+    );
+    // Another secret: the simulator refuses the handshake.
+    let e = RemoteEnv::new(cfg(Some(&other))).unwrap_err().to_string();
+    assert!(e.contains("refused this agent") && e.contains("secret"), "{e}");
+    // The same secret, given to a training run as env.zenoh_secret_file: it trains.
+    let mut train = wmrun();
+    train.args([
+        "train",
+        "--env",
+        "zenoh:it-py-secret",
+        "--policy",
+        "random",
+        "--set",
+        &format!("env.{}", connect_set(17506)),
+        "--set",
+        &format!("env.zenoh_secret_file={:?}", good.to_str().unwrap()),
+        "--set",
+        "run.num_envs=1",
+        "--set",
+        "run.rollout_steps=100",
+        "--set",
+        "run.total_steps=200",
+        "--set",
+        "run.progress=false",
+        "--set",
+        &format!("run.out_dir={:?}", dir.path().join("runs").to_str().unwrap()),
+    ]);
+    let out = run(train, Duration::from_secs(240));
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
 }
 
 #[test]

@@ -5,6 +5,7 @@ option) served over zenoh with the wmrun protocol (docs/PROTOCOL.md). See README
     python sim.py --name car-0                       # lockstep, tcp/127.0.0.1:7447
     python sim.py --name hw --env highway-fast-v0 --listen tcp/127.0.0.1:7448
     python sim.py --name live --mode streaming --rate 50
+    python sim.py --name car-0 --zenoh-secret-file secret   # only agents with the secret open it
 """
 
 import argparse
@@ -43,6 +44,24 @@ def space_json(space):
     raise SystemExit(f"unsupported space {space}: use Box, Discrete or MultiDiscrete")
 
 
+TAKEOVER_AFTER = 10.0  # s: an owner whose token never showed loses the simulator after this idle
+
+
+class Owner:
+    """The agent that drives the simulator, and its session: requests from it must be sealed
+    with key and carry a number window has not taken; replies to it are sealed with key."""
+
+    def __init__(self, agent, name, key, token_seen):
+        self.id, self.name, self.key, self.token_seen = agent, name, key, token_seen
+        self.last_seen = time.monotonic()
+        self.window = wz.ReplayWindow()
+
+
+def busy(o):
+    return (f"busy: {o.name} drives this lockstep simulator (one agent at a time); start another simulator "
+            f"or wait until that agent closes")
+
+
 def make_env(env_id, render):
     kwargs = {"render_mode": "rgb_array"} if render else {}
     if env_id not in gym.registry:
@@ -52,8 +71,8 @@ def make_env(env_id, render):
 
 
 class Sim:
-    def __init__(self, args):
-        self.args, self.name = args, args.name
+    def __init__(self, args, secret):
+        self.args, self.name, self.secret = args, args.name, secret
         self.env = make_env(args.env, render=not args.no_render)
         self.obs_space, self.obs_dtype = space_json(self.env.observation_space)
         self.act_space, self.act_dtype = space_json(self.env.action_space)
@@ -66,13 +85,14 @@ class Sim:
         self.info = {"protocol": wz.VERSION, "mode": args.mode,
                      "rate_hz": args.rate if args.mode == "streaming" else None,
                      "topics": args.mode == "lockstep",  # also takes step/render on call/*
+                     "secret": secret is not None,  # only agents that hold the shared secret open it
                      "spec": {"id": args.env, "observation_space": self.obs_space,
                               "action_space": self.act_space, "render_size": render_size,
                               "max_episode_steps": self.env.spec.max_episode_steps,
                               "deterministic": bool(deterministic), "metadata": {}}}
         self.obs = self.wire_obs(obs)
         self.episode, self.running = 0, False
-        self.owner = None  # [agent id, name, last request time, token seen]
+        self.owner = None  # an Owner
         self.live = set()
         self.lock = threading.Lock()
         self.rejected = 0
@@ -93,18 +113,19 @@ class Sim:
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.live.add(agent)
-                if self.owner and self.owner[0] == agent:
-                    self.owner[3] = True
+                if self.owner and self.owner.id == agent:
+                    self.owner.token_seen = True
             else:
                 self.live.discard(agent)
-                if self.owner and self.owner[0] == agent:
-                    log(f"{self.owner[1]} is gone; free")
+                if self.owner and self.owner.id == agent:
+                    log(f"{self.owner.name} is gone; free")
                     self.owner = None
 
     def handle(self, op, payload):
+        """The reply to one request (op: the key's last chunk), as State::handle in server.rs."""
         seq, agent = wz.header_ids(payload)
         try:
-            kind, seq, agent, f = wz.decode(payload)
+            kind, sealed, seq, agent, f = wz.decode(payload)
             if wz.OPS.get(op) != kind:
                 raise wz.ProtocolError("unexpected", f"a {kind} message sent to key `{op}`")
         except wz.ProtocolError as e:
@@ -113,46 +134,81 @@ class Sim:
             code = wz.ERRORS["version" if e.reason == "version" else "malformed"]
             return wz.encode("error", seq, agent, code=code, message=str(e))
 
-        def error(name, message):
-            return wz.encode("error", seq, agent, code=wz.ERRORS[name], message=message)
+        def error(name, message, key=None):
+            return wz.encode("error", seq, agent, key, code=wz.ERRORS[name], message=message)
 
         if kind == "spec_request":
             return wz.encode("spec", seq, agent, info=self.info)
+        if self.args.mode == "streaming":
+            if kind == "close":  # nothing to release: a streaming simulator has no owner
+                return wz.encode("ok", seq, agent)
+            return error("unsupported", f"simulator `{self.name}` streams: subscribe to "
+                                        f"{wz.key(self.name, 'stream/obs')} and publish actions on "
+                                        f"{wz.key(self.name, 'stream/action')}")
         with self.lock:
-            if kind == "close":
-                if self.owner and self.owner[0] == agent:
-                    log(f"{self.owner[1]} closed; free")
-                    self.owner = None
-                return wz.encode("ok", seq, agent)
-            if self.args.mode == "streaming":
-                return error("unsupported", f"simulator `{self.name}` streams: subscribe to "
-                                            f"{wz.key(self.name, 'stream/obs')}")
-            o = self.owner
             if kind == "open":
-                gone = o and o[0] not in self.live and (o[3] or time.monotonic() - o[2] > 10)
-                if o and o[0] != agent and not gone:
-                    return error("busy", f"busy: {o[1]} drives this lockstep simulator (one agent at a time)")
-                if not o or o[0] != agent:
-                    log(f"driven by {f['name']}")
-                    self.owner = [agent, f["name"], time.monotonic(), agent in self.live]
-                return wz.encode("ok", seq, agent)
+                return self.open(seq, agent, f, error)
+            # Everything else is a request of the owner's session.
+            o = self.owner
             if not o:
                 return error("not_open", "no agent has opened this simulator: send an open request first")
-            if o[0] != agent:
-                return error("busy", f"busy: {o[1]} drives this lockstep simulator (one agent at a time)")
-            o[2] = time.monotonic()
-        try:
-            return self.run(kind, seq, agent, f, error)
-        except Exception as e:  # the env failed: tell the agent, keep serving
-            return error("env", f"{type(e).__name__}: {e}")
+            if o.id != agent:
+                return error("busy", busy(o))
+            why = ("not sealed" if not sealed
+                   else "its tag is not the session's" if not wz.verify(payload, o.key)
+                   else "its request number was used before (a replay)" if not o.window.accept(seq)
+                   else None)
+            if why:
+                self.rejected += 1
+                log(f"rejected a {op} request in the name of {o.name} (unauthenticated): {why} "
+                    f"[{self.rejected} rejected so far]")
+                return error("unauthenticated", f"a {op} request that is not the session's ({why}): "
+                                                f"open the simulator first")
+            o.last_seen, key = time.monotonic(), o.key
+            if kind == "close":
+                log(f"{o.name} closed; free")
+                self.owner = None
+                return wz.encode("ok", seq, agent, key)
 
-    def run(self, kind, seq, agent, f, error):
+        def sealed_error(name, message):
+            return error(name, message, key)
+
+        try:
+            return self.run(kind, seq, agent, key, f, sealed_error)
+        except Exception as e:  # the env failed: tell the agent, keep serving
+            return sealed_error("env", f"{type(e).__name__}: {e}")
+
+    def open(self, seq, agent, f, error):
+        """An Open (under the lock): check the agent's hello, then take it as the owner unless an
+        agent holds the simulator (its own id included) and is not gone; as try_open in server.rs."""
+        who = f["name"]
+        if not wz.check_hello(self.secret, self.name, agent, f["nonce"], f["proof"]):
+            self.rejected += 1
+            log(f"refused an open from {who} (unauthenticated): its proof was not made with this simulator's "
+                f"shared secret [{self.rejected} rejected so far]")
+            why = ("requires a shared secret and the open did not prove it" if self.secret
+                   else "has no shared secret, but the agent used one")
+            return error("unauthenticated", f"simulator `{self.name}` {why}: give the agent the deployment's "
+                                            f"secret (env.zenoh_secret_file or {wz.SECRET_ENV})")
+        nonce, proof, key = wz.accept(self.secret, self.name, agent, f["nonce"])
+        o = self.owner
+        if o:
+            gone = o.id not in self.live and (o.token_seen or time.monotonic() - o.last_seen > TAKEOVER_AFTER)
+            if not gone:
+                return error("busy", busy(o))
+            log(f"{o.name} left without closing; {who} takes over")
+        log(f"driven by {who}")
+        self.owner = Owner(agent, who, key, agent in self.live)
+        return wz.encode("opened", seq, agent, nonce=nonce, proof=proof)
+
+    def run(self, kind, seq, agent, key, f, error):
+        """A request of the session (outside the lock); every reply is sealed with key."""
         if kind == "reset":
             seed = int(f["seed"]) if f["has_seed"] else None
             obs, info = self.env.reset(seed=seed, options=f["options"] or None)
             self.obs, self.running = self.wire_obs(obs), True
             self.episode += 1
-            return wz.encode("reset_reply", seq, agent, episode=self.episode, obs=self.obs, info=info)
+            return wz.encode("reset_reply", seq, agent, key, episode=self.episode, obs=self.obs, info=info)
         if kind == "step":
             if f["episode"] != self.episode:
                 return error("stale", f"this step is for episode {f['episode']}, episode {self.episode} is current")
@@ -164,12 +220,12 @@ class Sim:
                 return error("shape", str(e))
             obs, reward, terminated, truncated, info = self.env.step(action)
             self.obs, self.running = self.wire_obs(obs), not (terminated or truncated)
-            return wz.encode("step_reply", seq, agent, reward=reward, terminated=terminated,
+            return wz.encode("step_reply", seq, agent, key, reward=reward, terminated=terminated,
                              truncated=truncated, obs=self.obs, info=info)
         if kind == "render":
             if self.args.no_render:
                 return error("unsupported", "started with --no-render")
-            return wz.encode("frame", seq, agent, frame=np.asarray(self.env.render(), dtype=np.uint8))
+            return wz.encode("frame", seq, agent, key, frame=np.asarray(self.env.render(), dtype=np.uint8))
         return error("malformed", f"a {kind} message is not a request")
 
     def stream(self, session, stop):
@@ -178,7 +234,7 @@ class Sim:
 
         def on_action(sample):
             try:
-                kind, seq, agent, f = wz.decode(sample.payload.to_bytes())
+                kind, _, seq, agent, f = wz.decode(sample.payload.to_bytes())
                 if kind != "stream_action":
                     raise wz.ProtocolError("unexpected", f"a {kind} message on the action topic")
                 a = self.gym_action(f["action"])
@@ -216,6 +272,9 @@ def main():
     p.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/127.0.0.1:7447)")
     p.add_argument("--connect", action="append", default=[], help="endpoint to connect to (a router)")
     p.add_argument("--zenoh-config", help="a zenoh JSON5 config file (endpoints, TLS, access control)")
+    p.add_argument("--zenoh-secret-file", metavar="FILE",
+                   help=f"the deployment's shared secret (at least 16 bytes): only agents that hold it open "
+                        f"this simulator (default: the {wz.SECRET_ENV} variable, else no secret)")
     p.add_argument("--mode", choices=["lockstep", "streaming"], default="lockstep")
     p.add_argument("--rate", type=float, default=50.0, help="streaming: observations per second")
     p.add_argument("--seed", type=int, default=0, help="seed of the first reset")
@@ -223,6 +282,10 @@ def main():
     p.add_argument("--deterministic", type=lambda s: s.lower() in ("1", "true", "yes"), default=None,
                    help="declare same seed => same episode (default: true for CarRacing)")
     args = p.parse_args()
+    try:
+        secret = wz.resolve_secret(args.zenoh_secret_file)
+    except ValueError as e:
+        raise SystemExit(f"python-sim: {e}") from None
 
     if args.zenoh_config:
         conf = zenoh.Config.from_file(args.zenoh_config)
@@ -237,7 +300,7 @@ def main():
     if args.connect:
         conf.insert_json5("connect/endpoints", wz.json.dumps(args.connect))
 
-    sim = Sim(args)
+    sim = Sim(args, secret)
     session = zenoh.open(conf)
     agents = session.liveliness().declare_subscriber(wz.key(args.name, "agent/*"), sim.agent_event,
                                                      history=True)

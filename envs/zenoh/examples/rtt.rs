@@ -26,6 +26,7 @@ fn session(listen: bool, lowlatency: bool) -> zenoh::Session {
         zenoh_config: None,
         listen: listen.then(|| ep.clone()),
         connect: (!listen).then_some(ep),
+        secret_file: None,
     };
     let mut c = net.to_zenoh().unwrap();
     if lowlatency {

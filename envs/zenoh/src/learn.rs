@@ -16,12 +16,20 @@
 //! worker holds a liveliness token `wmrun/learn/<name>/worker/<id>`; when it goes, the
 //! learner frees the worker's index for another.
 //!
+//! **Sessions.** `Join` carries the worker's handshake hello and `Welcome` the learner's
+//! accept ([`crate::auth`]); everything after is sealed with the session's key, the worker's
+//! requests numbered (the header's `seq`, each number taken once), each reply carrying its
+//! request's number. A worker takes only sealed replies of the learner it joined; the learner
+//! takes requests for an index only from the session that joined it. With a shared secret
+//! ([`NetConfig::secret_file`]) peers without it can neither join nor answer as the learner.
+//!
 //! Weights carry whole checkpoint files (what `Policy::save` and `WorldModel::save` write),
 //! so any plugin works; the world model's files travel only when the worker does not have
 //! that world-model version yet.
 
+use crate::auth::{Accept, Handshake, Hello, ReplayWindow, Secret, SessionKey, TAG_LEN};
 use crate::net::{NAMESPACE, NetConfig, log, query_parts};
-use crate::protocol::{DecodeError, Limits, Reader, Reason, Rejections, WireTensor, put_str, put_tensor};
+use crate::protocol::{DecodeError, Limits, Reader, Reason, Rejections, SEALED, WireTensor, put_str, put_tensor};
 use std::collections::VecDeque;
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
@@ -34,7 +42,11 @@ use zenoh::sample::SampleKind;
 /// Magic bytes of every learner message.
 pub const MAGIC: [u8; 4] = *b"WMRL";
 /// Version of the learner messages; a message of another version is refused, naming both.
-pub const VERSION: u16 = 2;
+pub const VERSION: u16 = 3;
+/// The handshake label of the learner protocol (domain separation from the simulator's).
+pub const LEARN_LABEL: &str = "wmrun-learn-3";
+/// Size of the header: magic, version, kind, seq.
+pub const HEADER_LEN: usize = 12;
 /// Largest learner message accepted (a rollout of pixel observations is large).
 pub const MAX_MESSAGE_BYTES: usize = 1 << 30;
 
@@ -76,6 +88,8 @@ pub struct Welcome {
     pub seed_base: u64,
     /// The run's config, TOML with presets applied.
     pub config: String,
+    /// The learner's handshake accept.
+    pub accept: Accept,
 }
 
 /// One message between a learner and a worker.
@@ -87,6 +101,8 @@ pub enum Msg {
         worker: u64,
         /// A name for people (host and process).
         name: String,
+        /// The worker's handshake hello.
+        hello: Hello,
     },
     /// The learner's answer to `Join`.
     Welcome(Welcome),
@@ -152,9 +168,25 @@ fn put_bytes(out: &mut Vec<u8>, b: &[u8]) {
     out.extend_from_slice(b);
 }
 
-/// Encodes a message.
+/// Encodes a message, not sealed.
 pub fn encode(msg: &Msg) -> Vec<u8> {
     encode_with_version(VERSION, msg)
+}
+
+/// Encodes a message of a session: numbered `seq` and sealed with `key`.
+pub fn encode_sealed(msg: &Msg, seq: u32, key: &SessionKey) -> Vec<u8> {
+    seal(&encode(msg), seq, key)
+}
+
+/// Seals an encoded, unsealed message with `key` as the reply to (or request) `seq`.
+pub fn seal(encoded: &[u8], seq: u32, key: &SessionKey) -> Vec<u8> {
+    let mut out = Vec::with_capacity(encoded.len() + TAG_LEN);
+    out.extend_from_slice(encoded);
+    let kind = u16::from_le_bytes([out[6], out[7]]) | SEALED;
+    out[6..8].copy_from_slice(&kind.to_le_bytes());
+    out[8..12].copy_from_slice(&seq.to_le_bytes());
+    key.seal(&mut out);
+    out
 }
 
 /// Encodes a message claiming version `version` (tests check that others are refused).
@@ -165,15 +197,19 @@ pub fn encode_with_version(version: u16, msg: &Msg) -> Vec<u8> {
     out.extend_from_slice(&msg.code().to_le_bytes());
     out.extend_from_slice(&[0; 4]);
     match msg {
-        Msg::Join { worker, name } => {
+        Msg::Join { worker, name, hello } => {
             out.extend_from_slice(&worker.to_le_bytes());
             put_str(&mut out, name);
+            out.extend_from_slice(&hello.nonce);
+            out.extend_from_slice(&hello.proof);
         }
         Msg::Welcome(w) => {
             out.extend_from_slice(&w.index.to_le_bytes());
             out.extend_from_slice(&w.workers.to_le_bytes());
             out.extend_from_slice(&w.seed_base.to_le_bytes());
             put_str(&mut out, &w.config);
+            out.extend_from_slice(&w.accept.nonce);
+            out.extend_from_slice(&w.accept.proof);
         }
         Msg::Refused { message } | Msg::Stop { message } => put_str(&mut out, message),
         Msg::WeightsRequest {
@@ -224,9 +260,25 @@ fn limits() -> Limits {
     }
 }
 
+/// A decoded message and its framing.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Framed {
+    /// The message.
+    pub msg: Msg,
+    /// It ends with a session tag (checked by the receiver with the session's key).
+    pub sealed: bool,
+    /// The request number (0 outside a session).
+    pub seq: u32,
+}
+
 /// Decodes a message, checking magic, version, kind and every length; trailing bytes are an
-/// error.
+/// error. A sealed message's tag is not checked here.
 pub fn decode(buf: &[u8]) -> std::result::Result<Msg, DecodeError> {
+    decode_framed(buf).map(|f| f.msg)
+}
+
+/// [`decode`], with the framing.
+pub fn decode_framed(buf: &[u8]) -> std::result::Result<Framed, DecodeError> {
     if buf.len() > MAX_MESSAGE_BYTES {
         return Err(DecodeError::Oversized {
             len: buf.len(),
@@ -246,17 +298,43 @@ pub fn decode(buf: &[u8]) -> std::result::Result<Msg, DecodeError> {
         )));
     }
     let code = r.u16("the kind")?;
-    r.take(4, "the header")?;
+    let sealed = code & SEALED != 0;
+    let code = code & !SEALED;
+    let seq = r.u32("the request number")?;
+    let end = if sealed {
+        match buf.len().checked_sub(TAG_LEN) {
+            Some(e) if e >= HEADER_LEN => e,
+            _ => {
+                return Err(DecodeError::Truncated {
+                    what: "the tag of a sealed message",
+                    need: TAG_LEN,
+                    have: buf.len() - HEADER_LEN,
+                });
+            }
+        }
+    } else {
+        buf.len()
+    };
+    let mut r = Reader::new(&buf[..end], limits());
+    r.take(HEADER_LEN, "the header")?;
     let msg = match code {
         1 => Msg::Join {
             worker: r.u64("the worker id")?,
             name: r.str("the worker name")?.to_string(),
+            hello: Hello {
+                nonce: r.array("the worker's nonce")?,
+                proof: r.array("the worker's proof")?,
+            },
         },
         2 => Msg::Welcome(Welcome {
             index: r.u32("the index")?,
             workers: r.u32("the worker count")?,
             seed_base: r.u64("the seed base")?,
             config: r.str("the config")?.to_string(),
+            accept: Accept {
+                nonce: r.array("the learner's nonce")?,
+                proof: r.array("the learner's proof")?,
+            },
         }),
         3 => Msg::Refused {
             message: r.str("the message")?.to_string(),
@@ -321,7 +399,7 @@ pub fn decode(buf: &[u8]) -> std::result::Result<Msg, DecodeError> {
             r.remaining()
         )));
     }
-    Ok(msg)
+    Ok(Framed { msg, sealed, seq })
 }
 
 /// A rollout the learner received.
@@ -346,18 +424,22 @@ pub struct Gathered {
     pub missing: Vec<u32>,
 }
 
-#[derive(Clone, Debug)]
 struct Slot {
     worker: u64,
     name: String,
+    /// The session the worker joined with.
+    key: SessionKey,
+    window: ReplayWindow,
 }
 
 struct Shared {
+    name: String,
+    secret: Option<Secret>,
     workers: usize,
     seed_base: u64,
     config: String,
     slots: Vec<Option<Slot>>,
-    /// Current weights, encoded with and without the world model's files.
+    /// Current weights, encoded (unsealed) with and without the world model's files.
     full: Option<Arc<Vec<u8>>>,
     light: Option<Arc<Vec<u8>>>,
     version: u64,
@@ -366,9 +448,23 @@ struct Shared {
     rollouts: Sender<Received>,
 }
 
+/// The worker id a request names (every request but `Join` is in a session).
+fn worker_of(msg: &Msg) -> Option<u64> {
+    match msg {
+        Msg::WeightsRequest { worker, .. } | Msg::Rollout { worker, .. } => Some(*worker),
+        _ => None,
+    }
+}
+
 impl Shared {
-    fn handle(&mut self, op: &str, decoded: std::result::Result<Msg, DecodeError>, rejections: &Rejections) -> Vec<u8> {
-        let msg = match decoded {
+    fn handle(
+        &mut self,
+        op: &str,
+        raw: &[u8],
+        decoded: std::result::Result<Framed, DecodeError>,
+        rejections: &Rejections,
+    ) -> Vec<u8> {
+        let Framed { msg, sealed, seq } = match decoded {
             Ok(m) => m,
             Err(e) => {
                 rejections.count(e.reason());
@@ -378,46 +474,42 @@ impl Shared {
                 });
             }
         };
+        if let Msg::Join { worker, name, hello } = msg {
+            if op != "join" {
+                rejections.count(Reason::Unexpected);
+                return encode(&Msg::Refused {
+                    message: format!("a join message is not a `{op}` request"),
+                });
+            }
+            return self.join(worker, name, hello, rejections);
+        }
+        // A request of a session: the slot's key must have sealed it, with a new number.
+        let slot = worker_of(&msg).and_then(|w| self.slots.iter_mut().flatten().find(|s| s.worker == w));
+        let Some(slot) = slot else {
+            rejections.count(Reason::Unauthenticated);
+            return encode(&Msg::Refused {
+                message: "this worker holds no index of the learner (it never joined, or its index was freed): join \
+                          again"
+                    .into(),
+            });
+        };
+        if !sealed || slot.key.open(raw).is_none() || !slot.window.accept(seq as u64) {
+            let n = rejections.count(Reason::Unauthenticated);
+            log(format!(
+                "learner: rejected a `{op}` request in the name of worker `{}` (unauthenticated: not sealed with its \
+                 session's key, or a replayed number) [{n} rejected so far]",
+                slot.name
+            ));
+            return encode(&Msg::Refused {
+                message: "a request that is not the worker's session's: join again".into(),
+            });
+        }
+        let key = slot.key.clone();
+        let reply = |m: &Msg| encode_sealed(m, seq, &key);
         if let Some(why) = &self.stopped {
-            return encode(&Msg::Stop { message: why.clone() });
+            return reply(&Msg::Stop { message: why.clone() });
         }
         match (op, msg) {
-            ("join", Msg::Join { worker, name }) => {
-                let index = match self
-                    .slots
-                    .iter()
-                    .position(|s| s.as_ref().is_some_and(|s| s.worker == worker))
-                {
-                    Some(i) => i,
-                    None => match self.slots.iter().position(|s| s.is_none()) {
-                        Some(i) => {
-                            self.slots[i] = Some(Slot {
-                                worker,
-                                name: name.clone(),
-                            });
-                            log(format!("learner: worker `{name}` joined as index {i}"));
-                            i
-                        }
-                        None => {
-                            let names: Vec<String> =
-                                self.slots.iter().flatten().map(|s| format!("`{}`", s.name)).collect();
-                            return encode(&Msg::Refused {
-                                message: format!(
-                                    "the learner has its {} workers already ({}); raise run.workers or stop one",
-                                    self.workers,
-                                    names.join(", ")
-                                ),
-                            });
-                        }
-                    },
-                };
-                encode(&Msg::Welcome(Welcome {
-                    index: index as u32,
-                    workers: self.workers as u32,
-                    seed_base: self.seed_base,
-                    config: self.config.clone(),
-                }))
-            }
             (
                 "weights",
                 Msg::WeightsRequest {
@@ -432,9 +524,9 @@ impl Shared {
                     } else {
                         full
                     };
-                    b.as_ref().clone()
+                    seal(b, seq, &key)
                 }
-                _ => encode(&Msg::NotYet { version: self.version }),
+                _ => reply(&Msg::NotYet { version: self.version }),
             },
             (
                 "rollout",
@@ -448,20 +540,87 @@ impl Shared {
                 let owner = self.slots.get(index as usize).and_then(|s| s.as_ref());
                 if owner.is_none_or(|s| s.worker != worker) {
                     rejections.count(Reason::Unexpected);
-                    return encode(&Msg::Refused {
+                    return reply(&Msg::Refused {
                         message: format!("index {index} is not this worker's (it was given to another); join again"),
                     });
                 }
                 let _ = self.rollouts.send(Received { index, version, dict });
-                encode(&Msg::Ack)
+                reply(&Msg::Ack)
             }
             (op, m) => {
                 rejections.count(Reason::Unexpected);
-                encode(&Msg::Refused {
+                reply(&Msg::Refused {
                     message: format!("a {m:?} message is not a `{op}` request"),
                 })
             }
         }
+    }
+
+    /// A worker's join: checks its proof, gives it a free index and a session.
+    fn join(&mut self, worker: u64, name: String, hello: Hello, rejections: &Rejections) -> Vec<u8> {
+        if let Some(why) = &self.stopped {
+            return encode(&Msg::Stop { message: why.clone() });
+        }
+        let hs = Handshake {
+            secret: self.secret.as_ref(),
+            label: LEARN_LABEL,
+            context: &self.name,
+            id: worker,
+        };
+        if !hs.check_hello(&hello) {
+            let n = rejections.count(Reason::Unauthenticated);
+            log(format!(
+                "learner: refused worker `{name}` (unauthenticated): its proof was not made with this learner's shared \
+                 secret [{n} rejected so far]"
+            ));
+            return encode(&Msg::Refused {
+                message: format!(
+                    "learner `{}` {}: give the worker the deployment's secret (--zenoh-secret-file or {})",
+                    self.name,
+                    if self.secret.is_some() {
+                        "requires a shared secret and the join did not prove it"
+                    } else {
+                        "has no shared secret, but the worker used one"
+                    },
+                    crate::auth::SECRET_ENV
+                ),
+            });
+        }
+        if self.slots.iter().flatten().any(|s| s.worker == worker) {
+            // An index is never handed to whoever names its worker: a worker that must join
+            // again does so under a new id.
+            rejections.count(Reason::Unauthenticated);
+            return encode(&Msg::Refused {
+                message: format!("worker id {worker:016x} holds an index already; join under a new id"),
+            });
+        }
+        let Some(i) = self.slots.iter().position(|s| s.is_none()) else {
+            let names: Vec<String> = self.slots.iter().flatten().map(|s| format!("`{}`", s.name)).collect();
+            return encode(&Msg::Refused {
+                message: format!(
+                    "the learner has its {} workers already ({}); raise run.workers or stop one",
+                    self.workers,
+                    names.join(", ")
+                ),
+            });
+        };
+        let (accept, key) = hs.accept(&hello);
+        log(format!("learner: worker `{name}` joined as index {i}"));
+        let welcome = Msg::Welcome(Welcome {
+            index: i as u32,
+            workers: self.workers as u32,
+            seed_base: self.seed_base,
+            config: self.config.clone(),
+            accept,
+        });
+        let bytes = encode_sealed(&welcome, 0, &key);
+        self.slots[i] = Some(Slot {
+            worker,
+            name,
+            key,
+            window: ReplayWindow::default(),
+        });
+        bytes
     }
 }
 
@@ -499,13 +658,16 @@ impl Learner {
         if net.zenoh_config.is_none() && net.listen.is_none() {
             net.listen = Some(vec![DEFAULT_ENDPOINT.to_string()]);
         }
+        let secret = net.secret()?;
         let session = net.open()?;
         let (tx, rx) = channel();
         let shared = Arc::new(Mutex::new(Shared {
+            name: name.to_string(),
+            secret,
             workers,
             seed_base,
             config,
-            slots: vec![None; workers],
+            slots: (0..workers).map(|_| None).collect(),
             full: None,
             light: None,
             version: 0,
@@ -539,10 +701,9 @@ impl Learner {
                     };
                     let (op, bytes) = query_parts(&query, &prefix);
                     // Decoded before taking the lock: a rollout is large.
-                    let decoded = decode(&bytes);
-                    drop(bytes);
+                    let decoded = decode_framed(&bytes);
                     let reply = match sh.lock() {
-                        Ok(mut s) => s.handle(&op, decoded, &rj),
+                        Ok(mut s) => s.handle(&op, &bytes, decoded, &rj),
                         Err(_) => encode(&Msg::Stop {
                             message: "the learner failed".into(),
                         }),
@@ -761,6 +922,9 @@ pub struct WorkerLink {
     session: zenoh::Session,
     wake: Receiver<()>,
     timeout: Duration,
+    key: SessionKey,
+    seq: std::sync::atomic::AtomicU32,
+    rejections: Rejections,
     _parts: Vec<Box<dyn Send + Sync>>,
 }
 
@@ -773,21 +937,106 @@ impl std::fmt::Debug for WorkerLink {
     }
 }
 
+/// How [`ask`] takes replies.
+enum Expect<'a> {
+    /// A `Welcome` sealed with the key its accept gives (or a refusal).
+    Welcome(Handshake<'a>, Hello),
+    /// Replies sealed with the session's key, numbered as the request.
+    Session(&'a SessionKey, u32),
+}
+
+/// Sends `msg` (already encoded as `payload`) to learner `name`'s `op` and takes the first
+/// reply that `expect` accepts; others (a peer answering in the learner's name) are counted
+/// and skipped. Without one, an unsealed refusal of the learner is the answer (it refuses
+/// requests it cannot place in a session); else an error.
+fn ask(
+    session: &zenoh::Session,
+    name: &str,
+    op: &str,
+    payload: Vec<u8>,
+    timeout: Duration,
+    expect: Expect<'_>,
+    rejections: &Rejections,
+) -> Result<(Msg, Option<SessionKey>)> {
+    let replies = session
+        .get(learn_key(name, op))
+        .payload(payload)
+        .consolidation(ConsolidationMode::None)
+        .target(QueryTarget::All)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| Error::other(format!("cannot send the {op} request: {e}")))?;
+    let mut refusal = None;
+    let mut problem = None;
+    while let Ok(r) = replies.recv() {
+        let bytes = match r.result() {
+            Ok(s) => s.payload().to_bytes().into_owned(),
+            Err(e) => {
+                problem = Some(format!(
+                    "the learner answered {op} with a zenoh error: {}",
+                    String::from_utf8_lossy(&e.payload().to_bytes())
+                ));
+                continue;
+            }
+        };
+        let f = match decode_framed(&bytes) {
+            Ok(f) => f,
+            Err(e) => {
+                rejections.count(e.reason());
+                problem = Some(format!("the learner's reply to {op} could not be read: {e}"));
+                continue;
+            }
+        };
+        if !f.sealed {
+            match f.msg {
+                Msg::Refused { .. } | Msg::Stop { .. } if refusal.is_none() => refusal = Some(f.msg),
+                _ => {
+                    rejections.count(Reason::Unauthenticated);
+                    problem = Some(format!("an unsealed reply to {op}, skipped"));
+                }
+            }
+            continue;
+        }
+        let key = match (&expect, &f.msg) {
+            (Expect::Welcome(hs, hello), Msg::Welcome(w)) => hs.finish(hello, &w.accept),
+            (Expect::Welcome(..), _) => None,
+            (Expect::Session(k, seq), _) => (f.seq == *seq).then(|| (*k).clone()),
+        };
+        match key {
+            Some(k) if k.open(&bytes).is_some() => return Ok((f.msg, Some(k))),
+            _ => {
+                let n = rejections.count(Reason::Unauthenticated);
+                log(format!(
+                    "worker: skipped a reply to {op} that is not sealed by learner `{name}`'s session (a peer \
+                     answering in its name, or another shared secret) [{n} rejected so far]"
+                ));
+                problem = Some(format!(
+                    "a reply to {op} not sealed by the learner's session (another shared secret?)"
+                ));
+            }
+        }
+    }
+    if let Some(m) = refusal {
+        return Ok((m, None));
+    }
+    Err(Error::other(problem.unwrap_or_else(|| {
+        format!(
+            "no learner answered the {op} request within {:.0} s",
+            timeout.as_secs_f64()
+        )
+    })))
+}
+
 impl WorkerLink {
     /// Connects to learner `name` and joins it, trying for `timeout` (the learner may not be
-    /// up yet). `timeout` is also how long later requests wait for the learner.
+    /// up yet). `timeout` is also how long later requests wait for the learner. Each attempt
+    /// joins under a new worker id (and liveliness token): the learner never gives an index
+    /// to an id that holds one.
     pub fn join(net: &NetConfig, name: &str, worker_name: &str, timeout: Duration) -> Result<(WorkerLink, Welcome)> {
         crate::net::check_sim_name(name).map_err(|e| Error::config("--learner", e.to_string()))?;
+        let secret = net.secret()?;
         let session = net.open()?;
-        let id = crate::net::random_id();
         let zerr = |what: &str, e: zenoh::Error| Error::other(format!("worker: cannot {what}: {e}"));
-        let mut parts: Vec<Box<dyn Send + Sync>> = Vec::new();
-        let token = session
-            .liveliness()
-            .declare_token(learn_key(name, &format!("worker/{id:016x}")))
-            .wait()
-            .map_err(|e| zerr("declare its liveliness token", e))?;
-        parts.push(Box::new(token));
         let (tx, wake) = channel();
         let sub = session
             .declare_subscriber(learn_key(name, "version"))
@@ -796,38 +1045,77 @@ impl WorkerLink {
             })
             .wait()
             .map_err(|e| zerr("subscribe to the learner's versions", e))?;
-        parts.push(Box::new(sub));
-        let link = WorkerLink {
-            name: name.to_string(),
-            id,
-            session,
-            wake,
-            timeout,
-            _parts: parts,
-        };
+        let rejections = Rejections::default();
         let start = Instant::now();
-        let join = Msg::Join {
-            worker: id,
-            name: worker_name.to_string(),
-        };
         loop {
-            match link.ask("join", &join, Duration::from_secs(2)) {
-                Ok(Msg::Welcome(w)) => return Ok((link, w)),
-                Ok(Msg::Refused { message }) => {
+            let id = crate::net::random_id();
+            let token = session
+                .liveliness()
+                .declare_token(learn_key(name, &format!("worker/{id:016x}")))
+                .wait()
+                .map_err(|e| zerr("declare its liveliness token", e))?;
+            let hs = Handshake {
+                secret: secret.as_ref(),
+                label: LEARN_LABEL,
+                context: name,
+                id,
+            };
+            let hello = hs.hello();
+            let join = encode(&Msg::Join {
+                worker: id,
+                name: worker_name.to_string(),
+                hello,
+            });
+            let asked = ask(
+                &session,
+                name,
+                "join",
+                join,
+                Duration::from_secs(2),
+                Expect::Welcome(hs, hello),
+                &rejections,
+            );
+            match asked {
+                Ok((Msg::Welcome(w), Some(key))) => {
+                    let link = WorkerLink {
+                        name: name.to_string(),
+                        id,
+                        session,
+                        wake,
+                        timeout,
+                        key,
+                        seq: std::sync::atomic::AtomicU32::new(0),
+                        rejections,
+                        _parts: vec![Box::new(token), Box::new(sub)],
+                    };
+                    return Ok((link, w));
+                }
+                Ok((Msg::Refused { message }, _)) => {
                     return Err(Error::other(format!("learner `{name}` refused this worker: {message}")));
                 }
-                Ok(Msg::Stop { message }) => {
+                Ok((Msg::Stop { message }, _)) => {
                     return Err(Error::other(format!("learner `{name}` has stopped: {message}")));
                 }
-                Ok(other) => return Err(Error::other(format!("learner `{name}` answered join with {other:?}"))),
+                Ok((other, _)) => {
+                    return Err(Error::other(format!("learner `{name}` answered join with {other:?}")));
+                }
                 Err(e) if start.elapsed() >= timeout => {
                     return Err(Error::other(format!(
-                        "no learner `{name}` answered within {:.0} s ({}; {e}); start it with `wmrun train ... --set run.workers=N`",
+                        "no learner `{name}` answered within {:.0} s ({}; {e}); start it with `wmrun train ... --set \
+                         run.workers.count=N`{}",
                         timeout.as_secs_f64(),
-                        net.describe()
+                        net.describe(),
+                        if secret.is_some() {
+                            " with the same shared secret"
+                        } else {
+                            ""
+                        }
                     )));
                 }
-                Err(_) => std::thread::sleep(Duration::from_millis(200)),
+                Err(_) => {
+                    drop(token);
+                    std::thread::sleep(Duration::from_millis(200));
+                }
             }
         }
     }
@@ -837,30 +1125,25 @@ impl WorkerLink {
         self.id
     }
 
+    /// Replies this worker skipped (not sealed by its learner's session, unreadable).
+    pub fn rejections(&self) -> &Rejections {
+        &self.rejections
+    }
+
     fn ask(&self, op: &str, msg: &Msg, timeout: Duration) -> Result<Msg> {
-        let replies = self
-            .session
-            .get(learn_key(&self.name, op))
-            .payload(encode(msg))
-            .consolidation(ConsolidationMode::None)
-            .target(QueryTarget::All)
-            .timeout(timeout)
-            .wait()
-            .map_err(|e| Error::other(format!("cannot send the {op} request: {e}")))?;
-        match replies.recv() {
-            Ok(r) => match r.result() {
-                Ok(s) => decode(&s.payload().to_bytes())
-                    .map_err(|e| Error::other(format!("the learner's reply to {op} could not be read: {e}"))),
-                Err(e) => Err(Error::other(format!(
-                    "the learner answered {op} with a zenoh error: {}",
-                    String::from_utf8_lossy(&e.payload().to_bytes())
-                ))),
-            },
-            Err(_) => Err(Error::other(format!(
-                "no learner answered the {op} request within {:.0} s",
-                timeout.as_secs_f64()
-            ))),
-        }
+        let seq = self.seq.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        let payload = encode_sealed(msg, seq, &self.key);
+        let expect = Expect::Session(&self.key, seq);
+        ask(
+            &self.session,
+            &self.name,
+            op,
+            payload,
+            timeout,
+            expect,
+            &self.rejections,
+        )
+        .map(|(m, _)| m)
     }
 
     /// Waits for weights newer than `have_version` (asking again when the learner announces
@@ -926,12 +1209,20 @@ mod tests {
             Msg::Join {
                 worker: 7,
                 name: "host:1".into(),
+                hello: Hello {
+                    nonce: [1; 16],
+                    proof: [2; 16],
+                },
             },
             Msg::Welcome(Welcome {
                 index: 1,
                 workers: 2,
                 seed_base: 9,
                 config: "[run]\nseed = 1\n".into(),
+                accept: Accept {
+                    nonce: [3; 16],
+                    proof: [4; 16],
+                },
             }),
             Msg::Refused { message: "no".into() },
             Msg::WeightsRequest {
@@ -967,8 +1258,22 @@ mod tests {
 
     #[test]
     fn every_message_round_trips() {
+        let h = Handshake {
+            secret: None,
+            label: LEARN_LABEL,
+            context: "t",
+            id: 7,
+        };
+        let (_, key) = h.accept(&h.hello());
         for m in samples() {
             assert_eq!(decode(&encode(&m)).unwrap(), m);
+            let sealed = encode_sealed(&m, 9, &key);
+            let f = decode_framed(&sealed).unwrap();
+            assert_eq!((f.msg, f.sealed, f.seq), (m.clone(), true, 9));
+            assert!(key.open(&sealed).is_some(), "the tag verifies");
+            let mut forged = sealed.clone();
+            forged[HEADER_LEN] ^= 1;
+            assert!(key.open(&forged).is_none(), "a changed body does not");
         }
     }
 

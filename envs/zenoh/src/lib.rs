@@ -16,6 +16,7 @@
 
 #![warn(missing_docs)]
 
+pub mod auth;
 pub mod learn;
 pub mod net;
 pub mod protocol;

@@ -20,7 +20,9 @@
 //! connect to every simulator endpoint they are given (and reconnect by themselves when a
 //! simulator comes back).
 
-use crate::protocol::{Body, DecodeError, Kind, Limits, Message, Reason, Rejections, decode, encode};
+use crate::auth::{Handshake, Hello, Secret, SessionKey};
+use crate::protocol::{Body, DecodeError, ErrorCode, Kind, Limits, Message, Reason, Rejections, decode, encode_sealed};
+use crate::server::SIM_LABEL;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -162,6 +164,10 @@ pub struct NetConfig {
     pub listen: Option<Vec<String>>,
     /// Endpoints to connect to; `None`: the file's, or nothing.
     pub connect: Option<Vec<String>>,
+    /// A file holding the deployment's shared secret (docs/PROTOCOL.md, "Sessions"); `None`:
+    /// the `WMRUN_ZENOH_SECRET` variable, or no secret.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub secret_file: Option<PathBuf>,
 }
 
 impl NetConfig {
@@ -201,6 +207,12 @@ impl NetConfig {
             set(&mut c, "connect/endpoints", &list(l))?;
         }
         Ok(c)
+    }
+
+    /// The deployment's shared secret: [`NetConfig::secret_file`]'s, else the
+    /// [`crate::auth::SECRET_ENV`] variable's, else none.
+    pub fn secret(&self) -> Result<Option<crate::auth::Secret>> {
+        crate::auth::Secret::resolve(self.secret_file.as_deref())
     }
 
     /// Opens a zenoh session with this config.
@@ -276,6 +288,19 @@ struct Claim {
     _token: LivelinessToken,
     /// The paired topics to this simulator, made on first use.
     link: Option<Arc<Mutex<Link>>>,
+    /// The session this process opened with the simulator (its envs share it).
+    session: Option<SessionKey>,
+}
+
+/// How the replies to one request are authenticated.
+enum ReplyAuth<'a> {
+    /// Outside a session (`spec`): not at all.
+    None,
+    /// A request of the session: sealed replies only (and unsealed "not open" or "busy"
+    /// errors, which can only make the agent open again).
+    Session(&'a SessionKey),
+    /// `open`: an `Opened` whose accept verifies against the agent's hello.
+    Accept(Handshake<'a>, Hello),
 }
 
 /// What arrives for a request sent on paired topics.
@@ -382,6 +407,35 @@ fn next_reply(r: zenoh::Result<Option<zenoh::query::Reply>>) -> Next {
     }
 }
 
+/// Why reply `m` (of the request, `bytes` its raw form) does not pass `auth`, if it does not.
+fn unauthentic(auth: &ReplyAuth<'_>, m: &Message<'_>, bytes: &[u8]) -> Option<&'static str> {
+    match auth {
+        ReplyAuth::None => None,
+        ReplyAuth::Session(key) => {
+            if m.header.sealed {
+                return key
+                    .open(bytes)
+                    .is_none()
+                    .then_some("a reply whose tag is not the session's");
+            }
+            match &m.body {
+                Body::Error {
+                    code: ErrorCode::NotOpen | ErrorCode::Busy,
+                    ..
+                } => None,
+                _ => Some("an unsealed reply to a request of the session"),
+            }
+        }
+        ReplyAuth::Accept(hs, hello) => match &m.body {
+            Body::Opened { accept } if hs.finish(hello, accept).is_none() => Some(
+                "an open accepted with a proof that does not verify: the simulator (or a peer answering in its \
+                 name) does not hold this agent's shared secret",
+            ),
+            _ => None,
+        },
+    }
+}
+
 /// One reply (or why there is none) while a request waits.
 enum Next {
     Bytes(Vec<u8>),
@@ -401,6 +455,8 @@ pub struct Agent {
     seq: AtomicU64,
     claims: Mutex<HashMap<String, Claim>>,
     published: AtomicU64,
+    secret: Option<Secret>,
+    opening: Mutex<()>,
     /// Replies this agent rejected.
     pub rejections: Rejections,
 }
@@ -433,9 +489,12 @@ pub fn random_id() -> u64 {
 impl Agent {
     /// A new agent with its own session and id.
     pub fn open(net: &NetConfig) -> Result<Arc<Agent>> {
+        let secret = net.secret()?;
         let session = net.open()?;
         let id = random_id();
         Ok(Arc::new(Agent {
+            secret,
+            opening: Mutex::new(()),
             session,
             id,
             name: format!("wmrun pid {} agent {id:016x}", std::process::id()),
@@ -542,6 +601,7 @@ impl Agent {
                 envs: 1,
                 _token: token,
                 link: None,
+                session: None,
             },
         );
         Ok(true)
@@ -556,6 +616,68 @@ impl Agent {
                 claims.remove(sim);
             }
         }
+    }
+
+    /// True when this agent holds the deployment's shared secret.
+    pub fn has_secret(&self) -> bool {
+        self.secret.is_some()
+    }
+
+    /// True when an env of this process has opened a session with `sim` that its envs share.
+    pub fn has_session(&self, sim: &str) -> bool {
+        self.claims
+            .lock()
+            .expect("claims")
+            .get(sim)
+            .is_some_and(|c| c.session.is_some())
+    }
+
+    /// Forgets the session with `sim` (the simulator said it is not open: it restarted), so
+    /// that the next env to claim it opens a new one.
+    pub fn forget_session(&self, sim: &str) {
+        if let Some(c) = self.claims.lock().expect("claims").get_mut(sim) {
+            c.session = None;
+        }
+    }
+
+    /// Opens a session with `sim` (claimed first): the `open` handshake of
+    /// [`crate::auth`]. On success later requests to `sim` are sealed with the session's key.
+    pub fn open_session(&self, sim: &str, timeout: Duration, limits: Limits) -> std::result::Result<(), RequestError> {
+        let hs = Handshake {
+            secret: self.secret.as_ref(),
+            label: SIM_LABEL,
+            context: sim,
+            id: self.id,
+        };
+        // One open at a time, so that envs of this process claiming one simulator together
+        // share the session the first of them opens.
+        let _one = self.opening.lock().expect("open lock");
+        if self.has_session(sim) {
+            return Ok(());
+        }
+        let hello = hs.hello();
+        let open = Body::Open {
+            name: self.name.clone(),
+            hello,
+        };
+        let key = self.send(
+            sim,
+            &open,
+            Kind::Opened,
+            timeout,
+            limits,
+            false,
+            Duration::ZERO,
+            ReplyAuth::Accept(hs, hello),
+            |m| match m.body {
+                Body::Opened { accept } => Ok(hs.finish(&hello, &accept).expect("checked before")),
+                _ => Err(Error::other("not an Opened reply")),
+            },
+        )?;
+        if let Some(c) = self.claims.lock().expect("claims").get_mut(sim) {
+            c.session = Some(key);
+        }
+        Ok(())
     }
 
     /// Sends `body` to simulator `sim` and hands the first valid reply of kind `want` (or an
@@ -616,9 +738,51 @@ impl Agent {
         spin: Duration,
         on_reply: impl FnOnce(Message<'_>) -> Result<T>,
     ) -> std::result::Result<T, RequestError> {
+        let key = match body.kind() {
+            Kind::Reset | Kind::Step | Kind::Render | Kind::Close => {
+                let key = self
+                    .claims
+                    .lock()
+                    .expect("claims")
+                    .get(sim)
+                    .and_then(|c| c.session.clone());
+                match key {
+                    Some(k) => Some(k),
+                    None => {
+                        return Err(RequestError::Remote {
+                            code: ErrorCode::NotOpen,
+                            message: "this agent has no session with the simulator: open it first".into(),
+                        });
+                    }
+                }
+            }
+            _ => None,
+        };
+        let auth = key.as_ref().map_or(ReplyAuth::None, ReplyAuth::Session);
+        self.send(sim, body, want, timeout, limits, topics, spin, auth, on_reply)
+    }
+
+    /// Sends one request, sealed when `auth` is a session's, and waits for its reply.
+    #[allow(clippy::too_many_arguments)]
+    fn send<T>(
+        &self,
+        sim: &str,
+        body: &Body<'_>,
+        want: Kind,
+        timeout: Duration,
+        limits: Limits,
+        topics: bool,
+        spin: Duration,
+        auth: ReplyAuth<'_>,
+        on_reply: impl FnOnce(Message<'_>) -> Result<T>,
+    ) -> std::result::Result<T, RequestError> {
         let op = body.kind().op().expect("a request kind");
         let seq = self.seq.fetch_add(1, Ordering::Relaxed) + 1;
-        let payload = encode(seq, self.id, body);
+        let seal = match &auth {
+            ReplyAuth::Session(k) => Some(*k),
+            _ => None,
+        };
+        let payload = encode_sealed(seq, self.id, body, seal);
         let deadline = Instant::now() + timeout;
         let link = if topics && matches!(op, "step" | "render") {
             self.link(sim, op)
@@ -661,7 +825,7 @@ impl Agent {
                     Err(()) => Next::Timeout,
                 }
             };
-            return self.replies(sim, op, seq, want, timeout, limits, next, on_reply);
+            return self.replies(sim, op, seq, want, timeout, limits, &auth, next, on_reply);
         }
         let replies = self
             .session
@@ -681,7 +845,7 @@ impl Agent {
             });
             next_reply(polled.unwrap_or_else(|| replies.recv_deadline(deadline)))
         };
-        self.replies(sim, op, seq, want, timeout, limits, next, on_reply)
+        self.replies(sim, op, seq, want, timeout, limits, &auth, next, on_reply)
     }
 
     /// Takes replies from `next` until one answers request `seq` with `want` (or an error).
@@ -694,6 +858,7 @@ impl Agent {
         want: Kind,
         timeout: Duration,
         limits: Limits,
+        auth: &ReplyAuth<'_>,
         mut next: impl FnMut() -> Next,
         on_reply: impl FnOnce(Message<'_>) -> Result<T>,
     ) -> std::result::Result<T, RequestError> {
@@ -722,7 +887,17 @@ impl Agent {
                     continue;
                 }
             };
-            match decode(&bytes, limits) {
+            let decoded = decode(&bytes, limits);
+            if let Ok(m) = &decoded
+                && m.header.seq == seq
+                && m.header.agent == self.id
+                && let Some(why) = unauthentic(auth, m, &bytes)
+            {
+                self.reject(sim, Reason::Unauthenticated, why);
+                rejected = Some(why.to_string());
+                continue;
+            }
+            match decoded {
                 Ok(m) if m.header.seq != seq || m.header.agent != self.id => {
                     let why = format!(
                         "a reply for request {} of agent {:016x}, not {seq} of {:016x}",
@@ -843,6 +1018,7 @@ mod tests {
             zenoh_config: None,
             listen: Some(vec!["tcp/127.0.0.1:7999".into()]),
             connect: None,
+            secret_file: None,
         };
         let c = net.to_zenoh().unwrap();
         assert_eq!(c.get_json("mode").unwrap(), "\"peer\"");

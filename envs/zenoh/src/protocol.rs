@@ -6,14 +6,21 @@
 //!
 //! ```text
 //! header: magic b"WMZN" | version u16 | kind u16 | seq u64 | agent u64
+//! sealed: the kind's top bit (0x8000) set and a 16-byte tag after the body
 //! str:    len u32 | UTF-8 bytes                      (JSON objects travel as str)
 //! tensor: dtype u8 (0 u8, 1 f32, 2 i64) | ndim u8 | ndim x dim u32 | raw element bytes
 //! ```
+//!
+//! Messages of a session (an agent's `reset`, `step`, `render` and `close` after `open`, and
+//! the simulator's replies to them) are *sealed*: they end with a [`crate::auth::Tag`] under
+//! the session's key, which [`decode`] does not check ([`Header::sealed`] says one is there;
+//! [`crate::auth::SessionKey::open`] checks it on the raw bytes).
 //!
 //! Decoding never panics and never trusts a length: every declared size is checked against
 //! the bytes that are really there and against [`Limits`], and anything wrong is a
 //! [`DecodeError`] whose [`DecodeError::reason`] is one of the counted [`Reason`]s.
 
+use crate::auth::{Accept, Hello, SessionKey, TAG_LEN};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -23,7 +30,9 @@ use wm_core::{DType, EnvSpec, Error, Info, Result, Tensor, TensorView, TensorVie
 /// The first four bytes of every message.
 pub const MAGIC: [u8; 4] = *b"WMZN";
 /// The protocol version this crate speaks; a message of another version is rejected.
-pub const VERSION: u16 = 1;
+pub const VERSION: u16 = 2;
+/// The bit of the `kind` field that marks a sealed message.
+pub const SEALED: u16 = 0x8000;
 /// Size of the fixed header in bytes.
 pub const HEADER_LEN: usize = 24;
 /// Most dimensions a tensor may have.
@@ -38,10 +47,12 @@ pub enum Kind {
     SpecRequest,
     /// The simulator's [`SimInfo`] as JSON.
     Spec,
-    /// Agent asks to drive the simulator (body: the agent's name).
+    /// Agent asks to drive the simulator (body: the agent's name and its handshake hello).
     Open,
-    /// Success without data (reply to `Open` and `Close`).
+    /// Success without data (reply to `Close`).
     Ok,
+    /// The simulator's answer to `Open`: its handshake accept (the session starts).
+    Opened,
     /// Start an episode (body: optional seed, options JSON).
     Reset,
     /// First observation of an episode.
@@ -79,6 +90,7 @@ impl Kind {
             Kind::Render => 9,
             Kind::Frame => 10,
             Kind::Close => 11,
+            Kind::Opened => 12,
             Kind::Error => 15,
             Kind::StreamObs => 20,
             Kind::StreamAction => 21,
@@ -99,6 +111,7 @@ impl Kind {
             9 => Kind::Render,
             10 => Kind::Frame,
             11 => Kind::Close,
+            12 => Kind::Opened,
             15 => Kind::Error,
             20 => Kind::StreamObs,
             21 => Kind::StreamAction,
@@ -159,6 +172,9 @@ pub enum ErrorCode {
     Stale,
     /// The env produced or received an invalid value.
     InvalidValue,
+    /// The handshake or a tag did not verify: another secret, no secret where one is
+    /// required, or a message not sealed with the session's key.
+    Unauthenticated,
     /// A code this version does not know.
     Unknown(u16),
 }
@@ -177,6 +193,7 @@ impl ErrorCode {
             ErrorCode::Shape => 8,
             ErrorCode::Stale => 9,
             ErrorCode::InvalidValue => 10,
+            ErrorCode::Unauthenticated => 11,
             ErrorCode::Unknown(c) => c,
         }
     }
@@ -194,6 +211,7 @@ impl ErrorCode {
             8 => ErrorCode::Shape,
             9 => ErrorCode::Stale,
             10 => ErrorCode::InvalidValue,
+            11 => ErrorCode::Unauthenticated,
             c => ErrorCode::Unknown(c),
         }
     }
@@ -238,6 +256,10 @@ pub struct SimInfo {
     /// only answer queries, which agents then query.
     #[serde(default)]
     pub topics: bool,
+    /// The simulator requires the deployment's shared secret to open (the handshake checks
+    /// it; this only lets an agent without one say so clearly).
+    #[serde(default)]
+    pub secret: bool,
     /// The env's spaces and promises.
     pub spec: EnvSpec,
 }
@@ -371,6 +393,8 @@ impl<'a> WireTensor<'a> {
 pub struct Header {
     /// What the body is.
     pub kind: Kind,
+    /// The message ends with a session tag (the kind's [`SEALED`] bit).
+    pub sealed: bool,
     /// Request sequence number, chosen by the agent; a reply carries its request's.
     /// Streaming observations number themselves.
     pub seq: u64,
@@ -390,9 +414,16 @@ pub enum Body<'a> {
     Open {
         /// Who asks.
         name: String,
+        /// The agent's handshake hello (docs/PROTOCOL.md, "Sessions").
+        hello: Hello,
     },
     /// Success.
     Ok,
+    /// The simulator takes the agent: its handshake accept.
+    Opened {
+        /// The accept; with the agent's hello it gives the session key.
+        accept: Accept,
+    },
     /// Start an episode.
     Reset {
         /// The seed, or `None` to continue the simulator's generator.
@@ -479,6 +510,7 @@ impl Body<'_> {
             Body::Spec(_) => Kind::Spec,
             Body::Open { .. } => Kind::Open,
             Body::Ok => Kind::Ok,
+            Body::Opened { .. } => Kind::Opened,
             Body::Reset { .. } => Kind::Reset,
             Body::ResetReply { .. } => Kind::ResetReply,
             Body::Step { .. } => Kind::Step,
@@ -502,18 +534,24 @@ pub struct Message<'a> {
     pub body: Body<'a>,
 }
 
-/// Encodes a message with this crate's [`VERSION`].
+/// Encodes a message with this crate's [`VERSION`], not sealed.
 pub fn encode(seq: u64, agent: u64, body: &Body<'_>) -> Vec<u8> {
-    encode_with_version(VERSION, seq, agent, body)
+    encode_with_version(VERSION, seq, agent, body, None)
 }
 
-/// Encodes a message claiming protocol version `version` (tests use it to check that other
-/// versions are refused).
-pub fn encode_with_version(version: u16, seq: u64, agent: u64, body: &Body<'_>) -> Vec<u8> {
-    let mut out = Vec::with_capacity(HEADER_LEN + body_size_hint(body));
+/// Encodes a message of a session: sealed with `key` when given, else as [`encode`].
+pub fn encode_sealed(seq: u64, agent: u64, body: &Body<'_>, key: Option<&SessionKey>) -> Vec<u8> {
+    encode_with_version(VERSION, seq, agent, body, key)
+}
+
+/// Encodes a message claiming protocol version `version`, sealed with `key` when given
+/// (tests use other versions to check that they are refused).
+pub fn encode_with_version(version: u16, seq: u64, agent: u64, body: &Body<'_>, key: Option<&SessionKey>) -> Vec<u8> {
+    let mut out = Vec::with_capacity(HEADER_LEN + body_size_hint(body) + TAG_LEN);
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&version.to_le_bytes());
-    out.extend_from_slice(&body.kind().code().to_le_bytes());
+    let sealed = if key.is_some() { SEALED } else { 0 };
+    out.extend_from_slice(&(body.kind().code() | sealed).to_le_bytes());
     out.extend_from_slice(&seq.to_le_bytes());
     out.extend_from_slice(&agent.to_le_bytes());
     let json = |out: &mut Vec<u8>, m: &Info| {
@@ -523,7 +561,15 @@ pub fn encode_with_version(version: u16, seq: u64, agent: u64, body: &Body<'_>) 
     match body {
         Body::SpecRequest | Body::Ok | Body::Render | Body::Close => {}
         Body::Spec(info) => put_str(&mut out, &serde_json::to_string(info).expect("SimInfo serialises")),
-        Body::Open { name } => put_str(&mut out, name),
+        Body::Open { name, hello } => {
+            put_str(&mut out, name);
+            out.extend_from_slice(&hello.nonce);
+            out.extend_from_slice(&hello.proof);
+        }
+        Body::Opened { accept } => {
+            out.extend_from_slice(&accept.nonce);
+            out.extend_from_slice(&accept.proof);
+        }
         Body::Reset { seed, options } => {
             out.push(seed.is_some() as u8);
             out.extend_from_slice(&seed.unwrap_or(0).to_le_bytes());
@@ -576,6 +622,9 @@ pub fn encode_with_version(version: u16, seq: u64, agent: u64, body: &Body<'_>) 
             json(&mut out, info);
         }
         Body::StreamAction { action } => put_tensor(&mut out, action),
+    }
+    if let Some(k) = key {
+        k.seal(&mut out);
     }
     out
 }
@@ -632,16 +681,20 @@ pub enum Reason {
     Malformed,
     /// Well formed, but not what was asked for (wrong kind or sequence number, wrong key).
     Unexpected,
+    /// Not sealed with the session's key, a replayed request number, or a handshake proof
+    /// made without the deployment's secret.
+    Unauthenticated,
 }
 
 impl Reason {
     /// Every reason, in counter order.
-    pub const ALL: [Reason; 5] = [
+    pub const ALL: [Reason; 6] = [
         Reason::Truncated,
         Reason::Oversized,
         Reason::Version,
         Reason::Malformed,
         Reason::Unexpected,
+        Reason::Unauthenticated,
     ];
 
     /// The lower-case name.
@@ -652,6 +705,7 @@ impl Reason {
             Reason::Version => "wrong version",
             Reason::Malformed => "malformed",
             Reason::Unexpected => "unexpected",
+            Reason::Unauthenticated => "unauthenticated",
         }
     }
 }
@@ -771,6 +825,10 @@ impl<'a> Reader<'a> {
         Ok(u64::from_le_bytes(b.try_into().expect("8 bytes")))
     }
 
+    pub(crate) fn array<const N: usize>(&mut self, what: &'static str) -> std::result::Result<[u8; N], DecodeError> {
+        Ok(self.take(N, what)?.try_into().expect("N bytes"))
+    }
+
     pub(crate) fn f64(&mut self, what: &'static str) -> std::result::Result<f64, DecodeError> {
         Ok(f64::from_bits(self.u64(what)?))
     }
@@ -850,9 +908,30 @@ pub fn decode(buf: &[u8], limits: Limits) -> std::result::Result<Message<'_>, De
         return Err(DecodeError::Version { got: version });
     }
     let code = r.u16("the kind")?;
+    let sealed = code & SEALED != 0;
+    let code = code & !SEALED;
     let kind = Kind::from_code(code).ok_or_else(|| DecodeError::Malformed(format!("unknown message kind {code}")))?;
     let seq = r.u64("the sequence number")?;
     let agent = r.u64("the agent id")?;
+    let end = if sealed {
+        match buf.len().checked_sub(TAG_LEN) {
+            Some(e) if e >= r.pos => e,
+            _ => {
+                return Err(DecodeError::Truncated {
+                    what: "the tag of a sealed message",
+                    need: TAG_LEN,
+                    have: buf.len() - r.pos,
+                });
+            }
+        }
+    } else {
+        buf.len()
+    };
+    let mut r = Reader {
+        buf: &buf[..end],
+        pos: r.pos,
+        limits,
+    };
     let body = match kind {
         Kind::SpecRequest => Body::SpecRequest,
         Kind::Ok => Body::Ok,
@@ -864,6 +943,16 @@ pub fn decode(buf: &[u8], limits: Limits) -> std::result::Result<Message<'_>, De
         }
         Kind::Open => Body::Open {
             name: r.str("the agent name")?.to_string(),
+            hello: Hello {
+                nonce: r.array("the agent's nonce")?,
+                proof: r.array("the agent's proof")?,
+            },
+        },
+        Kind::Opened => Body::Opened {
+            accept: Accept {
+                nonce: r.array("the simulator's nonce")?,
+                proof: r.array("the simulator's proof")?,
+            },
         },
         Kind::Reset => {
             let has = r.bool("the has-seed flag")?;
@@ -910,14 +999,19 @@ pub fn decode(buf: &[u8], limits: Limits) -> std::result::Result<Message<'_>, De
             action: r.tensor("the action")?,
         },
     };
-    if r.pos != buf.len() {
+    if r.pos != end {
         return Err(DecodeError::Malformed(format!(
             "{} trailing bytes after a {kind:?} message",
-            buf.len() - r.pos
+            end - r.pos
         )));
     }
     Ok(Message {
-        header: Header { kind, seq, agent },
+        header: Header {
+            kind,
+            sealed,
+            seq,
+            agent,
+        },
         body,
     })
 }
@@ -925,7 +1019,7 @@ pub fn decode(buf: &[u8], limits: Limits) -> std::result::Result<Message<'_>, De
 /// Counters of rejected messages, by [`Reason`]. Shared between threads.
 #[derive(Debug, Default)]
 pub struct Rejections {
-    counts: [AtomicU64; 5],
+    counts: [AtomicU64; 6],
 }
 
 impl Rejections {
@@ -988,9 +1082,22 @@ mod tests {
                 mode: Mode::Lockstep,
                 rate_hz: None,
                 topics: true,
+                secret: false,
                 spec,
             })),
-            Body::Open { name: "tester".into() },
+            Body::Open {
+                name: "tester".into(),
+                hello: Hello {
+                    nonce: [7; 16],
+                    proof: [8; 16],
+                },
+            },
+            Body::Opened {
+                accept: Accept {
+                    nonce: [9; 16],
+                    proof: [10; 16],
+                },
+            },
             Body::Ok,
             Body::Reset {
                 seed: Some(7),
@@ -1046,7 +1153,8 @@ mod tests {
         match (a, b) {
             (SpecRequest, SpecRequest) | (Ok, Ok) | (Render, Render) | (Close, Close) => true,
             (Spec(x), Spec(y)) => x == y,
-            (Open { name: x }, Open { name: y }) => x == y,
+            (Open { name: x, hello: h1 }, Open { name: y, hello: h2 }) => x == y && h1 == h2,
+            (Opened { accept: a1 }, Opened { accept: a2 }) => a1 == a2,
             (Reset { seed: s1, options: o1 }, Reset { seed: s2, options: o2 }) => s1 == s2 && o1 == o2,
             (
                 ResetReply { episode, obs, info },
@@ -1129,17 +1237,32 @@ mod tests {
         let obs = Tensor::from_u8(&[4, 4, 3], (0..48).collect()).unwrap();
         let act = Tensor::from_f32(&[3], vec![-1.0, 0.25, f32::MIN_POSITIVE]).unwrap();
         for body in sample_bodies(&obs, &act) {
-            let bytes = encode(42, 0xdead_beef, &body);
-            let m = decode(&bytes, Limits::default()).unwrap_or_else(|e| panic!("{:?}: {e}", body.kind()));
-            assert_eq!(
-                m.header,
-                Header {
-                    kind: body.kind(),
-                    seq: 42,
-                    agent: 0xdead_beef
-                }
-            );
-            assert!(same(&body, &m.body), "{body:?} came back as {:?}", m.body);
+            let h = crate::auth::Handshake {
+                secret: None,
+                label: "test",
+                context: "sim",
+                id: 1,
+            };
+            let (_, key) = h.accept(&h.hello());
+            for sealed in [false, true] {
+                let bytes = encode_sealed(42, 0xdead_beef, &body, sealed.then_some(&key));
+                let m = decode(&bytes, Limits::default()).unwrap_or_else(|e| panic!("{:?}: {e}", body.kind()));
+                assert_eq!(
+                    m.header,
+                    Header {
+                        kind: body.kind(),
+                        sealed,
+                        seq: 42,
+                        agent: 0xdead_beef
+                    }
+                );
+                assert!(same(&body, &m.body), "{body:?} came back as {:?}", m.body);
+                assert_eq!(
+                    key.open(&bytes).is_some(),
+                    sealed,
+                    "only a sealed message carries the key's tag"
+                );
+            }
         }
     }
 
@@ -1174,11 +1297,12 @@ mod tests {
             obs: WireTensor::View(obs.view()),
             info: Info::new(),
         };
-        let bytes = encode_with_version(2, 1, 1, &body);
+        let bytes = encode_with_version(VERSION + 1, 1, 1, &body, None);
         let e = decode(&bytes, Limits::default()).unwrap_err();
-        assert_eq!(e, DecodeError::Version { got: 2 });
+        assert_eq!(e, DecodeError::Version { got: VERSION + 1 });
         assert!(
-            e.to_string().contains("version 2") && e.to_string().contains("version 1"),
+            e.to_string().contains(&format!("version {}", VERSION + 1))
+                && e.to_string().contains(&format!("version {VERSION}")),
             "{e}"
         );
         let good = encode(1, 1, &body);
@@ -1252,7 +1376,21 @@ mod tests {
             match decode(&bytes, limits) {
                 Ok(m) => {
                     decoded += 1;
-                    let again = encode_with_version(VERSION, m.header.seq, m.header.agent, &m.body);
+                    let fuzz_key = {
+                        let h = crate::auth::Handshake {
+                            secret: None,
+                            label: "fuzz",
+                            context: "sim",
+                            id: 1,
+                        };
+                        h.accept(&h.hello_with([0; 16])).1
+                    };
+                    let again = encode_sealed(
+                        m.header.seq,
+                        m.header.agent,
+                        &m.body,
+                        m.header.sealed.then_some(&fuzz_key),
+                    );
                     let back = decode(&again, limits).expect("a re-encoded message decodes");
                     assert_eq!(back.header, m.header);
                     let (a, b) = (tensors(&m.body), tensors(&back.body));

@@ -35,6 +35,11 @@ pub struct ZenohEnvConfig {
     /// control. `connect` and `listen`, when set, override its endpoints. Default unset.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub zenoh_config: Option<PathBuf>,
+    /// A file holding the deployment's shared secret, which the simulators hold too
+    /// (docs/PROTOCOL.md, "Sessions"). Default unset: the `WMRUN_ZENOH_SECRET` variable, or
+    /// no secret.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub zenoh_secret_file: Option<PathBuf>,
     /// Seconds a request may go unanswered before the simulator counts as lost. Default 10.
     pub timeout: f64,
     /// Seconds to wait for a simulator when the env is made. Default 10.
@@ -63,6 +68,7 @@ impl Default for ZenohEnvConfig {
             connect: None,
             listen: None,
             zenoh_config: None,
+            zenoh_secret_file: None,
             timeout: 10.0,
             connect_timeout: 10.0,
             reconnect_timeout: 600.0,
@@ -113,6 +119,9 @@ impl ZenohEnvConfig {
         if self.zenoh_config.is_none() && self.connect.is_none() {
             self.connect = Some(vec![crate::net::DEFAULT_ENDPOINT.to_string()]);
         }
+        if let Some(p) = &self.zenoh_secret_file {
+            crate::auth::Secret::from_file(p)?;
+        }
         Ok(self)
     }
 
@@ -122,6 +131,7 @@ impl ZenohEnvConfig {
             zenoh_config: self.zenoh_config.clone(),
             listen: self.listen.clone(),
             connect: self.connect.clone(),
+            secret_file: self.zenoh_secret_file.clone(),
         }
     }
 }
@@ -348,6 +358,18 @@ impl RemoteEnv {
                 info.mode
             ))));
         }
+        // A rogue or broken simulator must not make this agent allocate what it declares, nor
+        // hold it in a session: its sizes are checked before anything else.
+        if let Err(e) = check_sizes(sim, &info.spec, self.cfg.max_message_bytes) {
+            return Err(OpenError::Fatal(e));
+        }
+        if info.secret && !self.agent.has_secret() {
+            return Err(OpenError::Fatal(Error::other(format!(
+                "simulator `{sim}` requires the deployment's shared secret: give this agent the same secret as the \
+                 simulator (env.zenoh_secret_file = \"PATH\", or the {} variable)",
+                crate::auth::SECRET_ENV
+            ))));
+        }
         if let Some(why) = like.and_then(|s| compatible(s, &info.spec)) {
             return Err(OpenError::Retry(format!("`{sim}` has {why}; skipped")));
         }
@@ -363,10 +385,7 @@ impl RemoteEnv {
         if info.topics && self.cfg.topics {
             self.agent.prepare_topics(sim);
         }
-        let open = Body::Open {
-            name: self.agent.name().to_string(),
-        };
-        match self.agent.request(sim, &open, Kind::Ok, t, self.limits, |_| Ok(())) {
+        match self.agent.open_session(sim, t, self.limits) {
             Ok(()) => Ok(info),
             Err(e) => {
                 self.agent.release(sim);
@@ -375,6 +394,10 @@ impl RemoteEnv {
                         code: ErrorCode::Busy,
                         message,
                     } => OpenError::Busy(message),
+                    RequestError::Remote {
+                        code: ErrorCode::Unauthenticated,
+                        message,
+                    } => OpenError::Fatal(Error::other(format!("simulator `{sim}` refused this agent: {message}"))),
                     RequestError::Remote { code, message } => OpenError::Fatal(code.to_error(sim, &message)),
                     RequestError::Lost(why) => OpenError::Retry(format!("`{sim}`: {why}")),
                     RequestError::Failed(e) => OpenError::Fatal(e),
@@ -489,7 +512,18 @@ impl Env for RemoteEnv {
                     self.steps = 0;
                     return Ok(info);
                 }
-                Err(e) if Self::lost_means_retry(&e) => self.lose(&Self::why(&e), "during reset"),
+                Err(e) if Self::lost_means_retry(&e) => {
+                    if matches!(
+                        e,
+                        RequestError::Remote {
+                            code: ErrorCode::NotOpen,
+                            ..
+                        }
+                    ) {
+                        self.agent.forget_session(&sim);
+                    }
+                    self.lose(&Self::why(&e), "during reset")
+                }
                 // A reset starts an episode, so no conforming simulator calls it stale.
                 Err(RequestError::Remote {
                     code: ErrorCode::Stale,
@@ -546,6 +580,15 @@ impl Env for RemoteEnv {
                 Ok(t)
             }
             Err(e) if Self::lost_means_retry(&e) => {
+                if matches!(
+                    e,
+                    RequestError::Remote {
+                        code: ErrorCode::NotOpen,
+                        ..
+                    }
+                ) {
+                    self.agent.forget_session(&sim);
+                }
                 let during = format!("at step {} of an episode", self.steps + 1);
                 self.lose(&Self::why(&e), &during);
                 obs.copy_from(self.last_obs.view())?;

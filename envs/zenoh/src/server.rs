@@ -6,7 +6,12 @@
 //! so a step costs one network round trip plus the env's own time). One agent at a time drives
 //! the simulator: `open` by another agent is refused with a "busy" error until the owner closes,
 //! or its liveliness token `wmrun/<sim>/agent/<id>` disappears (its process ended), or it sent
-//! nothing for [`ServeOptions::takeover_after`] without ever showing a token.
+//! nothing for [`ServeOptions::takeover_after`] without ever showing a token. `open` is a
+//! handshake ([`crate::auth`]) that gives the owner a session key; every later request must be
+//! sealed with it (and carry a request number not seen before), and every reply to it is
+//! sealed, so another peer cannot act as the owner even with its agent id. With a shared
+//! secret ([`NetConfig::secret_file`] or `WMRUN_ZENOH_SECRET`) only agents that hold it can
+//! open.
 //!
 //! In **streaming** mode a thread steps the env at [`ServeOptions::rate_hz`], applying the
 //! latest action received on `wmrun/<sim>/stream/action` (none before the first: the current
@@ -16,13 +21,14 @@
 //! Requests that do not decode are answered with an error, logged and counted
 //! ([`Server::rejections`]); the env is always called through an [`EnvGuard`].
 
+use crate::auth::{Handshake, ReplayWindow, Secret, SessionKey};
 use crate::net::{
     NAMESPACE, NetConfig, agent_of_key, alive_key, answer_key, call_key, key, log, query_parts, stream_action_key,
     stream_obs_key,
 };
 use crate::protocol::{
     Body, ErrorCode, HEADER_LEN, Kind, Limits, Message, Mode, Reason, Rejections, SimInfo, VERSION, WireTensor, decode,
-    encode,
+    encode, encode_sealed,
 };
 use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -79,7 +85,14 @@ struct Owner {
     name: String,
     last_seen: Instant,
     token_seen: bool,
+    /// The session's key: requests and replies are sealed with it.
+    key: SessionKey,
+    /// The request numbers taken so far.
+    window: ReplayWindow,
 }
+
+/// The handshake label of the simulator protocol (domain separation from the learner's).
+pub const SIM_LABEL: &str = "wmrun-sim-2";
 
 struct State {
     name: String,
@@ -92,6 +105,7 @@ struct State {
     live_agents: HashSet<u64>,
     episode: u64,
     takeover_after: Duration,
+    secret: Option<Secret>,
 }
 
 /// A served env. Dropping it (or [`Server::stop`]) withdraws the simulator.
@@ -166,19 +180,14 @@ impl State {
         }
         let (seq, agent) = (header.seq, header.agent);
         let err = |code: ErrorCode, message: String| error_reply(seq, agent, code, message);
-        let env_err = |e: Error| error_reply(seq, agent, ErrorCode::of_error(&e), e.to_string());
-        match body {
-            Body::SpecRequest => return encode(seq, agent, &Body::Spec(Box::new(self.info.clone()))),
-            Body::Close => {
-                if self.owner.as_ref().is_some_and(|o| o.id == agent) {
-                    let o = self.owner.take().expect("checked");
-                    log(format!("simulator `{}`: {} closed; free", self.name, o.name));
-                }
-                return encode(seq, agent, &Body::Ok);
-            }
-            _ => {}
+        if let Body::SpecRequest = body {
+            return encode(seq, agent, &Body::Spec(Box::new(self.info.clone())));
         }
         if self.info.mode == Mode::Streaming {
+            if let Body::Close = body {
+                // Nothing to release: a streaming simulator has no owner.
+                return encode(seq, agent, &Body::Ok);
+            }
             return err(
                 ErrorCode::Unsupported,
                 format!(
@@ -189,13 +198,42 @@ impl State {
                 ),
             );
         }
-        if let Body::Open { name: who } = body {
-            return match self.try_open(agent, who) {
-                Ok(()) => encode(seq, agent, &Body::Ok),
+        if let Body::Open { name: who, hello } = body {
+            let hs = Handshake {
+                secret: self.secret.as_ref(),
+                label: SIM_LABEL,
+                context: &self.name,
+                id: agent,
+            };
+            if !hs.check_hello(&hello) {
+                let n = rejections.count(Reason::Unauthenticated);
+                log(format!(
+                    "simulator `{}` refused an open from {who} (unauthenticated): its proof was not made with this \
+                     simulator's shared secret [{n} rejected so far]",
+                    self.name
+                ));
+                return err(
+                    ErrorCode::Unauthenticated,
+                    format!(
+                        "simulator `{}` {}: give the agent the deployment's secret (env.zenoh_secret_file or {})",
+                        self.name,
+                        if self.secret.is_some() {
+                            "requires a shared secret and the open did not prove it"
+                        } else {
+                            "has no shared secret, but the agent used one"
+                        },
+                        crate::auth::SECRET_ENV
+                    ),
+                );
+            }
+            let (accept, key) = hs.accept(&hello);
+            return match self.try_open(agent, who, key) {
+                Ok(()) => encode(seq, agent, &Body::Opened { accept }),
                 Err(m) => err(ErrorCode::Busy, m),
             };
         }
-        match &mut self.owner {
+        // Everything else is a request of the owner's session.
+        let owner = match &mut self.owner {
             None => {
                 return err(
                     ErrorCode::NotOpen,
@@ -203,21 +241,46 @@ impl State {
                 );
             }
             Some(o) if o.id != agent => return err(ErrorCode::Busy, busy_message(o)),
-            Some(o) => o.last_seen = Instant::now(),
+            Some(o) => o,
+        };
+        if !header.sealed || owner.key.open(bytes).is_none() || !owner.window.accept(seq) {
+            let n = rejections.count(Reason::Unauthenticated);
+            let why = if !header.sealed {
+                "not sealed"
+            } else if owner.key.open(bytes).is_none() {
+                "its tag is not the session's"
+            } else {
+                "its request number was used before (a replay)"
+            };
+            log(format!(
+                "simulator `{}` rejected a {op} request in the name of {} (unauthenticated): {why} [{n} rejected so \
+                 far]",
+                self.name, owner.name
+            ));
+            return err(
+                ErrorCode::Unauthenticated,
+                format!("a {op} request that is not the session's ({why}): open the simulator first"),
+            );
+        }
+        owner.last_seen = Instant::now();
+        let key = owner.key.clone();
+        let sealed = |body: &Body<'_>| encode_sealed(seq, agent, body, Some(&key));
+        let err = |code: ErrorCode, message: String| sealed(&Body::Error { code, message });
+        let env_err = |e: Error| err(ErrorCode::of_error(&e), e.to_string());
+        if let Body::Close = body {
+            let o = self.owner.take().expect("checked");
+            log(format!("simulator `{}`: {} closed; free", self.name, o.name));
+            return sealed(&Body::Ok);
         }
         match body {
             Body::Reset { seed, options } => match self.env.reset(seed, &options, self.obs.view_mut()) {
                 Ok(info) => {
                     self.episode += 1;
-                    encode(
-                        seq,
-                        agent,
-                        &Body::ResetReply {
-                            episode: self.episode,
-                            obs: WireTensor::View(self.obs.view()),
-                            info,
-                        },
-                    )
+                    sealed(&Body::ResetReply {
+                        episode: self.episode,
+                        obs: WireTensor::View(self.obs.view()),
+                        info,
+                    })
                 }
                 Err(e) => env_err(e),
             },
@@ -236,17 +299,13 @@ impl State {
                     return env_err(e);
                 }
                 match self.env.step(self.action.view(), self.obs.view_mut()) {
-                    Ok(t) => encode(
-                        seq,
-                        agent,
-                        &Body::StepReply {
-                            reward: t.reward,
-                            terminated: t.terminated,
-                            truncated: t.truncated,
-                            obs: WireTensor::View(self.obs.view()),
-                            info: t.info,
-                        },
-                    ),
+                    Ok(t) => sealed(&Body::StepReply {
+                        reward: t.reward,
+                        terminated: t.terminated,
+                        truncated: t.truncated,
+                        obs: WireTensor::View(self.obs.view()),
+                        info: t.info,
+                    }),
                     Err(e) => env_err(e),
                 }
             }
@@ -258,13 +317,9 @@ impl State {
                     );
                 };
                 match self.env.render(frame.view_mut()) {
-                    Ok(()) => encode(
-                        seq,
-                        agent,
-                        &Body::Frame {
-                            frame: WireTensor::View(frame.view()),
-                        },
-                    ),
+                    Ok(()) => sealed(&Body::Frame {
+                        frame: WireTensor::View(frame.view()),
+                    }),
                     Err(e) => env_err(e),
                 }
             }
@@ -275,14 +330,11 @@ impl State {
         }
     }
 
-    fn try_open(&mut self, agent: u64, who: String) -> std::result::Result<(), String> {
+    fn try_open(&mut self, agent: u64, who: String, key: SessionKey) -> std::result::Result<(), String> {
         let live = self.live_agents.contains(&agent);
         if let Some(o) = &mut self.owner {
-            if o.id == agent {
-                o.last_seen = Instant::now();
-                o.token_seen |= live;
-                return Ok(());
-            }
+            // The owner's own id opening again is refused as well: a session is not handed to
+            // whoever names the owner (its other envs share its session without opening).
             let gone =
                 !self.live_agents.contains(&o.id) && (o.token_seen || o.last_seen.elapsed() > self.takeover_after);
             if !gone {
@@ -299,6 +351,8 @@ impl State {
             name: who,
             last_seen: Instant::now(),
             token_seen: live,
+            key,
+            window: ReplayWindow::default(),
         });
         Ok(())
     }
@@ -343,6 +397,7 @@ impl Server {
         if net.zenoh_config.is_none() && net.listen.is_none() {
             net.listen = Some(vec![crate::net::DEFAULT_ENDPOINT.to_string()]);
         }
+        let secret = net.secret()?;
         let session = net.open()?;
         let endpoints = net.listen.clone().unwrap_or_default();
         let info = SimInfo {
@@ -350,6 +405,7 @@ impl Server {
             mode: opts.mode,
             rate_hz: (opts.mode == Mode::Streaming).then_some(opts.rate_hz),
             topics: opts.mode == Mode::Lockstep && opts.topics,
+            secret: secret.is_some(),
             spec: spec.clone(),
         };
         let state = Arc::new(Mutex::new(State {
@@ -362,6 +418,7 @@ impl Server {
             env,
             info,
             owner: None,
+            secret,
             live_agents: HashSet::new(),
             episode: 0,
             takeover_after: opts.takeover_after,

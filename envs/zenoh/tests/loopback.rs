@@ -224,9 +224,13 @@ fn bad_requests_are_answered_rejected_and_counted() {
     assert!(m.contains("truncated"), "{m}");
     let (code, m) = send("step", b"hello, simulator".to_vec());
     assert!(code == ErrorCode::Malformed && m.contains("magic"), "{m}");
-    let v2 = protocol::encode_with_version(2, 1, 7, &Body::SpecRequest);
-    let (code, m) = send("spec", v2);
-    assert!(code == ErrorCode::Version && m.contains("version 2"), "{m}");
+    let other = protocol::VERSION + 1;
+    let v = protocol::encode_with_version(other, 1, 7, &Body::SpecRequest, None);
+    let (code, m) = send("spec", v);
+    assert!(
+        code == ErrorCode::Version && m.contains(&format!("version {other}")),
+        "{m}"
+    );
     let (code, m) = send("reset", protocol::encode(1, 7, &Body::SpecRequest));
     assert_eq!(code, ErrorCode::Malformed, "{m}");
     let (code, m) = send("step", step.clone());
@@ -261,9 +265,8 @@ fn garbage_replies_are_rejected_and_counted_not_fatal() {
     let _q = fake
         .declare_queryable("wmrun/junk/*")
         .callback(|q| {
-            let _ = q
-                .reply(q.key_expr().clone(), b"WMZN\x01\x00\x02\x00garbage".to_vec())
-                .wait();
+            let junk = [&b"WMZN"[..], &protocol::VERSION.to_le_bytes(), &[2, 0], b"garbage"].concat();
+            let _ = q.reply(q.key_expr().clone(), junk).wait();
         })
         .wait()
         .unwrap();
@@ -415,7 +418,8 @@ fn a_simulator_of_another_protocol_version_is_refused_at_once() {
         .callback(|q| {
             let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
             let m = protocol::decode(&bytes, Limits::default()).unwrap();
-            let reply = protocol::encode_with_version(2, m.header.seq, m.header.agent, &Body::Ok);
+            let reply =
+                protocol::encode_with_version(protocol::VERSION + 1, m.header.seq, m.header.agent, &Body::Ok, None);
             let _ = q.reply(q.key_expr().clone(), reply).wait();
         })
         .wait()
@@ -424,12 +428,17 @@ fn a_simulator_of_another_protocol_version_is_refused_at_once() {
     cfg.connect_timeout = 30.0;
     let start = Instant::now();
     let e = RemoteEnv::new(cfg).unwrap_err().to_string();
-    assert!(e.contains("version 2") && e.contains("version 1"), "{e}");
+    let (theirs, ours) = (protocol::VERSION + 1, protocol::VERSION);
+    assert!(
+        e.contains(&format!("version {theirs}")) && e.contains(&format!("version {ours}")),
+        "{e}"
+    );
     assert!(start.elapsed() < Duration::from_secs(10), "took {:?}", start.elapsed());
 }
 
-/// A rogue simulator `name` on `port`: it answers the spec request with `spec`, a reset with
-/// `reset`, and anything else with `Ok`.
+/// A rogue simulator `name` on `port`: it opens sessions as the protocol says (no secret),
+/// answers the spec request with `spec`, a reset with `reset` (sealed), and anything else with
+/// `Ok` (sealed).
 fn rogue(name: &str, port: u16, spec: wm_core::EnvSpec, reset: Body<'static>) -> zenoh::Session {
     let fake = NetConfig {
         listen: Some(vec![endpoint(port)]),
@@ -437,11 +446,25 @@ fn rogue(name: &str, port: u16, spec: wm_core::EnvSpec, reset: Body<'static>) ->
     }
     .open()
     .unwrap();
+    let keys = std::sync::Mutex::new(None);
+    let name2 = name.to_string();
     fake.declare_queryable(format!("wmrun/{name}/*"))
         .callback(move |q| {
             let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
             let m = protocol::decode(&bytes, Limits::default()).unwrap();
+            let (seq, agent) = (m.header.seq, m.header.agent);
+            let hs = wm_env_zenoh::auth::Handshake {
+                secret: None,
+                label: wm_env_zenoh::server::SIM_LABEL,
+                context: &name2,
+                id: agent,
+            };
             let reply = match m.body {
+                Body::Open { hello, .. } => {
+                    let (accept, key) = hs.accept(&hello);
+                    *keys.lock().unwrap() = Some(key);
+                    protocol::encode(seq, agent, &Body::Opened { accept })
+                }
                 Body::SpecRequest => protocol::encode(
                     m.header.seq,
                     m.header.agent,
@@ -450,11 +473,12 @@ fn rogue(name: &str, port: u16, spec: wm_core::EnvSpec, reset: Body<'static>) ->
                         mode: Mode::Lockstep,
                         rate_hz: None,
                         topics: false,
+                        secret: false,
                         spec: spec.clone(),
                     })),
                 ),
-                Body::Reset { .. } => protocol::encode(m.header.seq, m.header.agent, &reset),
-                _ => protocol::encode(m.header.seq, m.header.agent, &Body::Ok),
+                Body::Reset { .. } => protocol::encode_sealed(seq, agent, &reset, keys.lock().unwrap().as_ref()),
+                _ => protocol::encode_sealed(seq, agent, &Body::Ok, keys.lock().unwrap().as_ref()),
             };
             let _ = q.reply(q.key_expr().clone(), reply).wait();
         })

@@ -1,0 +1,345 @@
+//! Hostile peers (issue 19): another process on the zenoh network must not drive, close or
+//! feed a simulator's session, nor join or act for a learner's worker, and with a shared
+//! secret a peer without it gets nowhere. Each test uses its own ports.
+
+use std::time::Duration;
+use wm_core::{Env, EnvExt, Tensor};
+use wm_env_zenoh::auth::{Handshake, Secret};
+use wm_env_zenoh::learn::{self, Learner, Msg, Next, Weights, WorkerLink};
+use wm_env_zenoh::protocol::{self, Body, ErrorCode, Limits, Mode, Reason};
+use wm_env_zenoh::{Agent, NetConfig, RemoteEnv, ServeOptions, Server, ZenohEnvConfig};
+use zenoh::Wait;
+
+fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn reach() -> Box<dyn Env> {
+    let p = wm_env_reach::PLUGINS.iter().find(|p| p.name == "reach").unwrap();
+    match p.factory {
+        wm_core::Factory::Env(f) => f(&serde_json::json!({"max_steps": 40})).unwrap(),
+        _ => unreachable!(),
+    }
+}
+
+fn serve(name: &str, port: u16, secret_file: Option<std::path::PathBuf>) -> Server {
+    let mut opts = ServeOptions::new(name);
+    opts.net.listen = Some(vec![endpoint(port)]);
+    opts.net.secret_file = secret_file;
+    opts.mode = Mode::Lockstep;
+    Server::start(reach(), opts).unwrap()
+}
+
+fn env_config(id: &str, port: u16) -> ZenohEnvConfig {
+    ZenohEnvConfig {
+        id: id.into(),
+        connect: Some(vec![endpoint(port)]),
+        timeout: 2.0,
+        connect_timeout: 5.0,
+        reconnect_timeout: 10.0,
+        ..Default::default()
+    }
+}
+
+fn secret_file(dir: &std::path::Path, name: &str, secret: &str) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, secret).unwrap();
+    p
+}
+
+/// Sends raw bytes to `wmrun/<sim>/<op>` and returns the decoded reply.
+fn query(session: &zenoh::Session, sim: &str, op: &str, bytes: Vec<u8>) -> (ErrorCode, String) {
+    let replies = session
+        .get(format!("wmrun/{sim}/{op}"))
+        .payload(bytes)
+        .timeout(Duration::from_secs(3))
+        .wait()
+        .unwrap();
+    let r = replies.recv_timeout(Duration::from_secs(3)).unwrap().expect("a reply");
+    let b = r.result().unwrap().payload().to_bytes().into_owned();
+    match protocol::decode(&b, Limits::default()).unwrap().body {
+        Body::Error { code, message } => (code, message),
+        other => panic!("expected an error reply, got {other:?}"),
+    }
+}
+
+#[test]
+fn another_peer_cannot_drive_close_or_replay_in_the_owners_name() {
+    let server = serve("owned", 17601, None);
+    // The attacker is a peer the owner talks to as well (it listens where the owner
+    // connects), knows the owner's id (it is in the owner's liveliness token) and watches the
+    // paired topics, so it gets the owner's real step requests.
+    let attacker = NetConfig {
+        listen: Some(vec![endpoint(17611)]),
+        connect: Some(vec![endpoint(17601)]),
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let mut cfg = env_config("owned", 17601);
+    cfg.connect = Some(vec![endpoint(17601), endpoint(17611)]);
+    let agent = Agent::open(&cfg.net()).unwrap();
+    let mut env = RemoteEnv::with_agent(agent.clone(), cfg).unwrap();
+    let act = Tensor::from_f32(&[2], vec![0.1, 0.1]).unwrap();
+    env.reset_owned(Some(1)).unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _spy = attacker
+        .declare_subscriber("wmrun/owned/call/step")
+        .callback(move |s| {
+            let _ = tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut captured = None;
+    for _ in 0..20 {
+        env.step_owned(&act).unwrap();
+        if let Ok(b) = rx.recv_timeout(Duration::from_millis(200)) {
+            captured = Some(b);
+            break;
+        }
+    }
+    let id = agent.id();
+    let reset = protocol::encode(
+        1,
+        id,
+        &Body::Reset {
+            seed: Some(9),
+            options: Default::default(),
+        },
+    );
+    let (code, m) = query(&attacker, "owned", "reset", reset);
+    assert_eq!(code, ErrorCode::Unauthenticated, "{m}");
+    let (code, m) = query(&attacker, "owned", "close", protocol::encode(2, id, &Body::Close));
+    assert_eq!(code, ErrorCode::Unauthenticated, "{m}");
+    // A key of the attacker's own making does not pass either.
+    let hs = Handshake {
+        secret: None,
+        label: wm_env_zenoh::server::SIM_LABEL,
+        context: "owned",
+        id,
+    };
+    let (_, wrong) = hs.accept(&hs.hello());
+    let forged = protocol::encode_sealed(3, id, &Body::Close, Some(&wrong));
+    let (code, m) = query(&attacker, "owned", "close", forged);
+    assert_eq!(code, ErrorCode::Unauthenticated, "{m}");
+    // Nor does opening again under the owner's id.
+    let hello = hs.hello();
+    let open = protocol::encode(
+        4,
+        id,
+        &Body::Open {
+            name: "attacker".into(),
+            hello,
+        },
+    );
+    let (code, m) = query(&attacker, "owned", "open", open);
+    assert_eq!(code, ErrorCode::Busy, "{m}");
+    // A replayed request of the owner's is refused: its number was used.
+    let captured = captured.expect("the spy saw a step on the paired topics");
+    let (code, m) = query(&attacker, "owned", "step", captured);
+    assert_eq!(code, ErrorCode::Unauthenticated, "{m}");
+    assert!(m.contains("replay"), "{m}");
+    assert!(
+        server.rejections().get(Reason::Unauthenticated) >= 4,
+        "{}",
+        server.rejections().summary()
+    );
+    // The owner drives on, undisturbed.
+    for _ in 0..5 {
+        env.step_owned(&act).unwrap();
+    }
+    env.reset_owned(Some(2)).unwrap();
+}
+
+#[test]
+fn forged_replies_are_skipped_and_the_simulators_are_taken() {
+    let _server = serve("fed", 17602, None);
+    // A peer that answers every reset of `fed` at once with an observation of its own.
+    let fake = NetConfig {
+        connect: Some(vec![endpoint(17602)]),
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let junk = Tensor::from_f32(&[4], vec![99.0; 4]).unwrap();
+    let _q = fake
+        .declare_queryable("wmrun/fed/reset")
+        .callback(move |q| {
+            let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let m = protocol::decode(&bytes, Limits::default()).unwrap();
+            let reply = protocol::encode(
+                m.header.seq,
+                m.header.agent,
+                &Body::ResetReply {
+                    episode: 1,
+                    obs: protocol::WireTensor::View(junk.view()),
+                    info: Default::default(),
+                },
+            );
+            let _ = q.reply(q.key_expr().clone(), reply).wait();
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let agent = Agent::open(&env_config("fed", 17602).net()).unwrap();
+    let mut env = RemoteEnv::with_agent(agent.clone(), env_config("fed", 17602)).unwrap();
+    let mut local = reach();
+    for seed in 0..10 {
+        let (obs, _) = env.reset_owned(Some(seed)).unwrap();
+        let (want, _) = local.reset_owned(Some(seed)).unwrap();
+        assert!(obs.bitwise_eq(&want), "seed {seed}: the forged observation was taken");
+    }
+}
+
+#[test]
+fn with_a_shared_secret_only_agents_that_hold_it_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = secret_file(dir.path(), "good", "a shared secret of the deployment\n");
+    let other = secret_file(dir.path(), "other", "another secret, just as long");
+    let _server = serve("locked", 17603, Some(good.clone()));
+    let e = RemoteEnv::new(env_config("locked", 17603)).unwrap_err().to_string();
+    assert!(
+        e.contains("requires the deployment's shared secret") && e.contains("zenoh_secret_file"),
+        "{e}"
+    );
+    let mut cfg = env_config("locked", 17603);
+    cfg.zenoh_secret_file = Some(other);
+    let e = RemoteEnv::new(cfg).unwrap_err().to_string();
+    assert!(e.contains("refused this agent") && e.contains("secret"), "{e}");
+    let mut cfg = env_config("locked", 17603);
+    cfg.zenoh_secret_file = Some(good);
+    let mut env = RemoteEnv::new(cfg).unwrap();
+    env.reset_owned(Some(0)).unwrap();
+    env.step_owned(&Tensor::from_f32(&[2], vec![0.1, 0.1]).unwrap())
+        .unwrap();
+    // A secret file that is too short is a config error naming the key.
+    let short = secret_file(dir.path(), "short", "short");
+    let mut cfg = env_config("locked", 17603);
+    cfg.zenoh_secret_file = Some(short);
+    let e = cfg.resolved().unwrap_err().to_string();
+    assert!(e.contains("zenoh_secret_file") && e.contains("at least 16"), "{e}");
+    assert!(Secret::new(b"0123456789abcdef").is_ok());
+}
+
+fn learner_net(port: u16, secret: Option<std::path::PathBuf>) -> NetConfig {
+    NetConfig {
+        listen: Some(vec![endpoint(port)]),
+        secret_file: secret,
+        ..Default::default()
+    }
+}
+
+fn worker_net(port: u16, secret: Option<std::path::PathBuf>) -> NetConfig {
+    NetConfig {
+        connect: Some(vec![endpoint(port)]),
+        secret_file: secret,
+        ..Default::default()
+    }
+}
+
+fn weights(version: u64) -> Weights {
+    Weights {
+        version,
+        world_model_version: 0,
+        seed: 1,
+        frames: false,
+        latents: false,
+        files: vec![("policy.safetensors".into(), vec![version as u8; 8])],
+    }
+}
+
+#[test]
+fn with_a_shared_secret_only_workers_that_hold_it_join() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = secret_file(dir.path(), "good", "a shared secret of the deployment");
+    let other = secret_file(dir.path(), "other", "another secret, just as long");
+    let _learner = Learner::start(&learner_net(17604, Some(good.clone())), "sl", 1, "[run]\n".into(), 5).unwrap();
+    let t = Duration::from_secs(5);
+    for bad in [None, Some(other)] {
+        let e = WorkerLink::join(&worker_net(17604, bad), "sl", "w", t)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("refused this worker") && e.contains("secret"), "{e}");
+    }
+    let (_link, welcome) = WorkerLink::join(&worker_net(17604, Some(good)), "sl", "w", t).unwrap();
+    assert_eq!((welcome.index, welcome.seed_base), (0, 5));
+}
+
+#[test]
+fn another_peer_cannot_act_for_a_joined_worker_and_a_worker_takes_only_its_learner() {
+    let learner = Learner::start(&learner_net(17605, None), "wl", 2, "[run]\n".into(), 5).unwrap();
+    let t = Duration::from_secs(5);
+    let (link, welcome) = WorkerLink::join(&worker_net(17605, None), "wl", "real", t).unwrap();
+    let attacker = worker_net(17605, None).open().unwrap();
+    let ask = |op: &str, msg: &Msg| -> Msg {
+        let replies = attacker
+            .get(learn::learn_key("wl", op))
+            .payload(learn::encode(msg))
+            .timeout(t)
+            .wait()
+            .unwrap();
+        let r = replies.recv_timeout(t).unwrap().expect("a reply");
+        learn::decode(&r.result().unwrap().payload().to_bytes()).unwrap()
+    };
+    // In the worker's name, unsealed: refused.
+    let m = ask(
+        "weights",
+        &Msg::WeightsRequest {
+            worker: link.id(),
+            have_version: 0,
+            have_world_model: u64::MAX,
+        },
+    );
+    assert!(
+        matches!(&m, Msg::Refused { message } if message.contains("session")),
+        "{m:?}"
+    );
+    let m = ask(
+        "rollout",
+        &Msg::Rollout {
+            worker: link.id(),
+            index: welcome.index,
+            version: 1,
+            dict: Default::default(),
+        },
+    );
+    assert!(matches!(&m, Msg::Refused { .. }), "{m:?}");
+    // Joining under the worker's id: refused, its index stays its own.
+    let hs = Handshake {
+        secret: None,
+        label: learn::LEARN_LABEL,
+        context: "wl",
+        id: link.id(),
+    };
+    let m = ask(
+        "join",
+        &Msg::Join {
+            worker: link.id(),
+            name: "attacker".into(),
+            hello: hs.hello(),
+        },
+    );
+    assert!(
+        matches!(&m, Msg::Refused { message } if message.contains("holds an index")),
+        "{m:?}"
+    );
+    assert!(learner.rejections().get(Reason::Unauthenticated) >= 3);
+    // A peer answering weights requests in the learner's name, at once, with its own files.
+    let _q = attacker
+        .declare_queryable(learn::learn_key("wl", "weights"))
+        .callback(|q| {
+            let fake = learn::encode(&Msg::Weights(weights(99)));
+            let _ = q.reply(q.key_expr().clone(), fake).wait();
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    for v in 1..=5 {
+        learner.publish(weights(v)).unwrap();
+        match link.next_weights(v - 1, None).unwrap() {
+            Next::Weights(w) => assert_eq!(w, weights(v), "the worker took a forged reply"),
+            Next::Stop(m) => panic!("stopped: {m}"),
+        }
+    }
+}
