@@ -146,6 +146,11 @@ pub struct CarRacingConfig {
     /// choices of a `Discrete(k)` action mean. Default empty: Gymnasium's five (nothing,
     /// right 0.6, left 0.6, gas 0.2, brake 0.8).
     pub discrete_actions: Vec<[f32; 3]>,
+    /// With `continuous = true`: `Box(2)` actions `[steer, throttle]` in `[-1, 1]`, where a
+    /// positive throttle is gas and a negative one brake (the agent's action set; car, track and
+    /// reward unchanged). A head centred on 0 then neither accelerates nor brakes, where
+    /// Gymnasium's `[steer, gas, brake]` centred in its bounds brakes at 0.5. Default `false`.
+    pub throttle_axis: bool,
     /// `pixels` (default) or `vector`.
     pub observation: Observation,
     /// Side of a pixel observation: 96 (default, Gymnasium's) or 64.
@@ -181,6 +186,7 @@ impl Default for CarRacingConfig {
         CarRacingConfig {
             continuous: true,
             discrete_actions: Vec::new(),
+            throttle_axis: false,
             observation: Observation::Pixels,
             frame_size: 96,
             grayscale: false,
@@ -209,6 +215,12 @@ impl CarRacingConfig {
             return Err(Error::config(
                 "discrete_actions",
                 "is an action set for continuous = false",
+            ));
+        }
+        if self.throttle_axis && !self.continuous {
+            return Err(Error::config(
+                "throttle_axis",
+                "is an action set for continuous = true (for discrete actions use discrete_actions)",
             ));
         }
         for (i, [steer, gas, brake]) in self.discrete_actions.iter().enumerate() {
@@ -569,7 +581,19 @@ impl CarRacing {
 
     /// `(steer, gas, brake)` and the number of clipped elements.
     fn parse_action(&self, action: TensorView<'_>) -> Result<([f32; 3], usize)> {
-        if self.cfg.continuous {
+        if self.cfg.continuous && self.cfg.throttle_axis {
+            let a = action.expect_f32("carracing actions")?;
+            if a.len() != 2 {
+                return Err(Error::Shape(format!(
+                    "carracing actions with throttle_axis have 2 elements [steer, throttle], got {}",
+                    a.len()
+                )));
+            }
+            let mut v = [a[0], a[1]];
+            let clipped = self.action_space().clip_in_place(&mut v)?;
+            let [steer, t] = v;
+            Ok(([steer, t.max(0.0), (-t).max(0.0)], clipped))
+        } else if self.cfg.continuous {
             let a = action.expect_f32("carracing actions")?;
             if a.len() != 3 {
                 return Err(Error::Shape(format!(
@@ -608,7 +632,9 @@ impl CarRacing {
     }
 
     fn action_space(&self) -> Space {
-        if self.cfg.continuous {
+        if self.cfg.continuous && self.cfg.throttle_axis {
+            Space::box_per_element(&[2], DType::F32, vec![-1.0, -1.0], vec![1.0, 1.0])
+        } else if self.cfg.continuous {
             Space::box_per_element(&[3], DType::F32, vec![-1.0, 0.0, 0.0], vec![1.0, 1.0, 1.0])
         } else if self.cfg.discrete_actions.is_empty() {
             Space::discrete(5)
@@ -647,7 +673,9 @@ impl Env for CarRacing {
         metadata.insert("physics_dt".into(), Json::from(DT as f64));
         metadata.insert("frame_skip".into(), Json::from(self.cfg.frame_skip));
         metadata.insert("reward_threshold".into(), Json::from(900.0));
-        let meaning = if self.cfg.continuous {
+        let meaning = if self.cfg.continuous && self.cfg.throttle_axis {
+            "[steer (-1 left .. +1 right), throttle (-1 full brake .. 0 nothing .. +1 full gas)]".to_string()
+        } else if self.cfg.continuous {
             "[steer (-1 left .. +1 right), gas (0..1), brake (0..1)]".to_string()
         } else if self.cfg.discrete_actions.is_empty() {
             "0 nothing, 1 steer right, 2 steer left, 3 gas 0.2, 4 brake 0.8".to_string()

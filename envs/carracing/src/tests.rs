@@ -430,3 +430,36 @@ fn long_random_drives_stay_in_the_observation_space() {
     }
     assert!(ends >= 2, "episodes end: {ends}");
 }
+
+#[test]
+fn a_throttle_axis_is_gas_above_zero_and_brake_below() {
+    let cfg = CarRacingConfig {
+        throttle_axis: true,
+        ..Default::default()
+    };
+    let mut env = CarRacing::new(cfg).unwrap();
+    assert_eq!(env.spec().action_space.shape(), vec![2]);
+    env.reset_owned(Some(3)).unwrap();
+    for _ in 0..30 {
+        env.step_owned(&Tensor::vector(vec![0.0, 1.0])).unwrap();
+    }
+    assert!(env.car.wheels[2].gas > 0.9, "full throttle is full gas");
+    assert!(env.car.speed() > 1.0);
+    env.step_owned(&Tensor::vector(vec![0.0, -0.5])).unwrap();
+    assert_eq!(env.car.wheels[2].gas, 0.0, "a negative throttle gives no gas");
+    assert!(
+        env.car.wheels[0].brake > 0.49 && env.car.wheels[0].brake < 0.51,
+        "and brakes by its size"
+    );
+    assert!(
+        env.step_owned(&Tensor::vector(vec![0.0, 1.0, 0.0])).is_err(),
+        "three elements are refused"
+    );
+    let bad = CarRacingConfig {
+        throttle_axis: true,
+        continuous: false,
+        ..Default::default()
+    };
+    let e = CarRacing::new(bad).err().expect("refused").to_string();
+    assert!(e.contains("throttle_axis"), "{e}");
+}

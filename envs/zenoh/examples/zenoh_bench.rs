@@ -182,6 +182,32 @@ fn remote(ports: &[u16], pattern: &str, topics: bool, spin_us: u64) -> Box<dyn E
     Box::new(RemoteEnv::new(cfg).unwrap())
 }
 
+/// What sessions add to each lockstep step in CPU time: sealing a step request and its
+/// 96x96x3 reply on one side and checking both tags on the other (HMAC-SHA-256,
+/// `wm_env_zenoh::auth`), measured in-process.
+fn seal_cost() {
+    let h = wm_env_zenoh::auth::Handshake {
+        secret: None,
+        label: "bench",
+        context: "echo",
+        id: 1,
+    };
+    let (_, key) = h.accept(&h.hello());
+    let reply = vec![7u8; 96 * 96 * 3 + 64];
+    let request = vec![1u8; 64];
+    let n = 2000;
+    let start = Instant::now();
+    for _ in 0..n {
+        for m in [&request, &reply] {
+            let mut sealed = m.clone();
+            key.seal(&mut sealed);
+            assert!(key.open(std::hint::black_box(&sealed)).is_some());
+        }
+    }
+    let us = start.elapsed().as_secs_f64() * 1e6 / n as f64;
+    println!("sessions: sealing and checking one step's request and 27.7 kB reply costs {us:.1} us of CPU");
+}
+
 fn main() {
     // The runtime the `wmrun` binary uses (its child processes inherit it).
     // SAFETY: the first thing main does, before any thread starts.
@@ -207,6 +233,7 @@ fn main() {
         "{:<10} {:<34} {:>11} {:>10} {:>9} {:>9}",
         "env", "configuration", "steps/s", "us/step", "p50 us", "p99 us"
     );
+    seal_cost();
     let envs: Vec<&str> = arg(&args, "--envs").map_or(vec!["echo", "carracing"], |s| s.split(',').collect());
     let modes: Vec<&str> = arg(&args, "--modes").map_or(vec!["queries", "topics", "sleep"], |s| s.split(',').collect());
     for &env in &envs {
