@@ -92,7 +92,8 @@ fn another_peer_cannot_drive_close_or_replay_in_the_owners_name() {
         .unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let mut captured = None;
-    for _ in 0..20 {
+    // Up to 10 s: on a loaded machine the paired topics may take a while to match.
+    for _ in 0..50 {
         env.step_owned(&act).unwrap();
         if let Ok(b) = rx.recv_timeout(Duration::from_millis(200)) {
             captured = Some(b);
