@@ -99,6 +99,18 @@ impl Secret {
     }
 }
 
+/// The message a responder (`simulator \`car-0\``, `learner \`wmrun\``) sends when an
+/// `initiator`'s (`agent`, `worker`) hello does not verify against its `secret`; `setting`
+/// is where the initiator is given the secret.
+pub fn refusal(secret: Option<&Secret>, responder: &str, initiator: &str, setting: &str) -> String {
+    let why = if secret.is_some() {
+        format!("requires a shared secret and the {initiator} did not prove it")
+    } else {
+        format!("has no shared secret, but the {initiator} used one")
+    };
+    format!("{responder} {why}: give the {initiator} the deployment's secret ({setting} or {SECRET_ENV})")
+}
+
 fn mac(key: &[u8], parts: &[&[u8]]) -> HmacSha256 {
     let mut m = HmacSha256::new_from_slice(key).expect("HMAC takes keys of any length");
     for p in parts {

@@ -574,15 +574,11 @@ impl Shared {
                  secret [{n} rejected so far]"
             ));
             return encode(&Msg::Refused {
-                message: format!(
-                    "learner `{}` {}: give the worker the deployment's secret (--zenoh-secret-file or {})",
-                    self.name,
-                    if self.secret.is_some() {
-                        "requires a shared secret and the join did not prove it"
-                    } else {
-                        "has no shared secret, but the worker used one"
-                    },
-                    crate::auth::SECRET_ENV
+                message: crate::auth::refusal(
+                    self.secret.as_ref(),
+                    &format!("learner `{}`", self.name),
+                    "worker",
+                    "--zenoh-secret-file",
                 ),
             });
         }

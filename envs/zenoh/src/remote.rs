@@ -242,7 +242,6 @@ impl RemoteEnv {
         let deadline = Instant::now() + secs(env.cfg.connect_timeout);
         let (sim, info) = env.acquire(deadline, None)?;
         env.topics = info.topics && env.cfg.topics;
-        check_sizes(&sim, &info.spec, env.cfg.max_message_bytes)?;
         env.spec = info.spec;
         env.last_obs = env.spec.observation_space.zeros();
         env.sim = Some(sim);

@@ -214,15 +214,11 @@ impl State {
                 ));
                 return err(
                     ErrorCode::Unauthenticated,
-                    format!(
-                        "simulator `{}` {}: give the agent the deployment's secret (env.zenoh_secret_file or {})",
-                        self.name,
-                        if self.secret.is_some() {
-                            "requires a shared secret and the open did not prove it"
-                        } else {
-                            "has no shared secret, but the agent used one"
-                        },
-                        crate::auth::SECRET_ENV
+                    crate::auth::refusal(
+                        self.secret.as_ref(),
+                        &format!("simulator `{}`", self.name),
+                        "agent",
+                        "env.zenoh_secret_file",
                     ),
                 );
             }
@@ -243,15 +239,17 @@ impl State {
             Some(o) if o.id != agent => return err(ErrorCode::Busy, busy_message(o)),
             Some(o) => o,
         };
-        if !header.sealed || owner.key.open(bytes).is_none() || !owner.window.accept(seq) {
+        let unauthentic = if !header.sealed {
+            Some("not sealed")
+        } else if owner.key.open(bytes).is_none() {
+            Some("its tag is not the session's")
+        } else if !owner.window.accept(seq) {
+            Some("its request number was used before (a replay)")
+        } else {
+            None
+        };
+        if let Some(why) = unauthentic {
             let n = rejections.count(Reason::Unauthenticated);
-            let why = if !header.sealed {
-                "not sealed"
-            } else if owner.key.open(bytes).is_none() {
-                "its tag is not the session's"
-            } else {
-                "its request number was used before (a replay)"
-            };
             log(format!(
                 "simulator `{}` rejected a {op} request in the name of {} (unauthenticated): {why} [{n} rejected so \
                  far]",
