@@ -128,6 +128,23 @@ def test_vector_agent_with_a_squashed_gaussian(tmp_path):
     assert np.abs(wanted).max() <= 1.0
 
 
+def test_vector_agent_with_a_beta_head(tmp_path):
+    out = train_and_export(
+        tmp_path,
+        [
+            "--env", "reach", "--policy", "ppo-latent",
+            "--set", "run.total_steps=2048", "--set", 'policy.box_head="beta"',
+        ],
+        steps=200,
+    )
+    arch = json.loads(headers(out / "policy.safetensors")[0]["architecture"])
+    assert arch["head"]["type"] == "beta"
+    chosen, wanted = replay(out)
+    assert chosen.shape == wanted.shape and chosen.dtype == np.float32
+    np.testing.assert_allclose(chosen, wanted, atol=1e-5)
+    assert np.abs(wanted).max() <= 1.0
+
+
 def test_not_an_export_is_refused(tmp_path):
     (tmp_path / "agent.json").write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(ValueError, match="not a wmrun agent"):

@@ -18,6 +18,19 @@ pub enum Activation {
     Tanh,
 }
 
+/// The distribution of the actions of a Box action space.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BoxHead {
+    /// A diagonal Gaussian with a learned, state-independent log standard deviation, each
+    /// bounded element squashed into its bounds by `tanh` (CleanRL's continuous head).
+    SquashedGaussian,
+    /// A Beta distribution per element, scaled to its bounds, with both concentrations
+    /// `1 + softplus(.)` of the actor's output (state-dependent; no `init_log_std`). Every
+    /// element must be bounded. The well-tuned pixel PPOs of CarRacing use it.
+    Beta,
+}
+
 /// The length of the learning-rate anneal: `anneal_updates = N` or `anneal_updates = "auto"`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Anneal {
@@ -123,6 +136,8 @@ pub struct PpoConfig {
     pub normalize_inputs: bool,
     /// Initial log standard deviation of the Gaussian head. Default 0.
     pub init_log_std: f64,
+    /// The head of a Box action space: `squashed_gaussian` (default) or `beta`.
+    pub box_head: BoxHead,
     /// Widths of the fully connected hidden layers: the actor's and the critic's trunks for
     /// `ppo-latent` (default `[64]`: the paper's `Linear(64,64)`), the shared layers after the
     /// convolutions for `ppo-pixels` (default `[512]`).
@@ -161,6 +176,7 @@ impl PpoConfig {
             normalize_rewards: false,
             normalize_inputs: false,
             init_log_std: 0.0,
+            box_head: BoxHead::SquashedGaussian,
             hidden: vec![64],
             activation: Activation::Relu,
             conv_channels: vec![32, 64, 64],

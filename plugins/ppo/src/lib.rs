@@ -177,7 +177,7 @@ impl Ppo {
     pub fn new(kind: Kind, cfg: PpoConfig, context: &PolicyContext) -> Result<Self> {
         cfg.validate()?;
         let anneal_updates = cfg.anneal_updates.updates(context.planned_updates).ok();
-        let head = Head::new(&context.action_space)?;
+        let head = Head::new(&context.action_space, cfg.box_head)?;
         let input_shape = context.input_space.shape();
         if matches!(
             context.input_space,
@@ -778,6 +778,11 @@ impl Policy for Ppo {
                 "shape": shape,
                 "squash": squash,
                 "log_std": "actor.log_std",
+            }),
+            dist::Head::Beta { shape, bounds } => serde_json::json!({
+                "type": "beta",
+                "shape": shape,
+                "bounds": bounds,
             }),
             dist::Head::Categorical { sizes, starts, shape } => serde_json::json!({
                 "type": "categorical",

@@ -1,5 +1,5 @@
 use super::*;
-use crate::config::Anneal;
+use crate::config::{Anneal, BoxHead};
 use wm_core::{DType, Tensor, check};
 
 fn ctx(input: Space, action: Space) -> PolicyContext {
@@ -60,7 +60,7 @@ fn clipped_objective_by_hand() {
 #[test]
 fn gaussian_log_prob_by_hand() {
     let space = Space::box_per_element(&[2], DType::F32, vec![-1.0, 0.0], vec![1.0, 4.0]);
-    let head = Head::new(&space).unwrap();
+    let head = Head::new(&space, BoxHead::SquashedGaussian).unwrap();
     let mu = [0.3f32, -0.2];
     let log_std = [-0.5f32, 0.1];
     let action = [0.25f32, 3.0];
@@ -79,10 +79,189 @@ fn gaussian_log_prob_by_hand() {
     assert!((got - want).abs() < 1e-4, "{got} vs {want}");
 }
 
+/// `ln Gamma` and digamma of the Beta head against tabulated values.
+#[test]
+fn ln_gamma_and_digamma_match_tables() {
+    let x = t1(vec![1.0, 1.5, 2.0, 2.5, 10.0, 37.25]);
+    let lg = to_vec(&dist::ln_gamma(&x).unwrap()).unwrap();
+    // ln Gamma(37.25): ln(36.25!) by ln Gamma(x + 1) = ln Gamma(x) + ln x from ln Gamma(10).
+    let ln_g_37_25 = {
+        // Lanczos-free check: sum of logs from a tabulated ln Gamma(1.25) = -0.0982718364.
+        let mut v = -0.098_271_836_421_813_2f64;
+        let mut y = 1.25f64;
+        while y < 37.0 {
+            v += y.ln();
+            y += 1.0;
+        }
+        v
+    };
+    let want = [
+        0.0,
+        -0.120_782_237_635_245_2,
+        0.0,
+        0.284_682_870_472_919_2,
+        12.801_827_480_081_469,
+        ln_g_37_25,
+    ];
+    for (g, w) in lg.iter().zip(want) {
+        assert!((*g as f64 - w).abs() < 2e-5 * w.abs().max(1.0), "ln Gamma: {g} vs {w}");
+    }
+    let dg = to_vec(&dist::digamma(&x).unwrap()).unwrap();
+    let want = [
+        -0.577_215_664_901_532_9,
+        0.036_489_973_978_576_5,
+        0.422_784_335_098_467_1,
+        0.703_156_640_645_243_2,
+        2.251_752_589_066_721,
+        (37.25f64).ln() - 0.5 / 37.25 - 1.0 / (12.0 * 37.25 * 37.25),
+    ];
+    for (g, w) in dg.iter().zip(want) {
+        assert!((*g as f64 - w).abs() < 2e-5, "digamma: {g} vs {w}");
+    }
+}
+
+/// The scaled Beta head: its density integrates to 1 over the bounds, its entropy is
+/// `-E[log p]` by quadrature, its seeded samples average to the deterministic action (the
+/// mean), and unbounded spaces are refused with a config error.
+#[test]
+fn beta_head_is_a_density_on_the_bounds() {
+    let space = Space::box_per_element(&[2], DType::F32, vec![-1.0, 0.0], vec![1.0, 4.0]);
+    let head = Head::new(&space, BoxHead::Beta).unwrap();
+    assert_eq!((head.param_dim(), head.std_dim()), (4, 0));
+    // raw outputs: alpha_0, alpha_1, beta_0, beta_1.
+    let raw = [0.3f32, 2.0, -1.2, 0.5];
+    let (alpha, beta) = (
+        [dist::concentration(raw[0]), dist::concentration(raw[1])],
+        [dist::concentration(raw[2]), dist::concentration(raw[3])],
+    );
+    let k = 4000;
+    let bounds = [(-1.0f32, 2.0f32), (0.0, 4.0)];
+    let rows: Vec<usize> = (0..k).collect();
+    // Each element alone (a one-element head over its bounds), on a grid of midpoints.
+    let (mut one_ent, mut one_logp) = (Vec::new(), Vec::new());
+    for j in 0..2 {
+        let (lo, w) = bounds[j];
+        let one = Space::box_per_element(&[1], DType::F32, vec![lo as f64], vec![(lo + w) as f64]);
+        let h1 = Head::new(&one, BoxHead::Beta).unwrap();
+        let xs: Vec<f32> = (0..k).map(|i| lo + w * (i as f32 + 0.5) / k as f32).collect();
+        let o1 = CTensor::from_vec([raw[j], raw[2 + j]].repeat(k), (k, 2), &Device::Cpu).unwrap();
+        let a1 = Tensor::from_f32(&[k, 1], xs).unwrap();
+        let (lp, en) = h1
+            .log_prob_entropy(&o1, None, &h1.targets(&a1.view(), &rows).unwrap())
+            .unwrap();
+        let lp = to_vec(&lp).unwrap();
+        let dx = w as f64 / k as f64;
+        let mass: f64 = lp.iter().map(|&l| (l as f64).exp() * dx).sum();
+        let entropy: f64 = lp.iter().map(|&l| -(l as f64) * (l as f64).exp() * dx).sum();
+        assert!(
+            (mass - 1.0).abs() < 2e-3,
+            "element {j}: the density integrates to {mass}"
+        );
+        let e = to_vec(&en).unwrap()[0] as f64;
+        assert!(
+            (e - entropy).abs() < 5e-3,
+            "element {j}: entropy {e} vs quadrature {entropy}"
+        );
+        one_ent.push(e);
+        one_logp.push(lp);
+    }
+    // Both elements together: log-probabilities and entropies add up over elements.
+    let acts: Vec<f32> = (0..k)
+        .flat_map(|i| bounds.iter().map(move |&(lo, w)| lo + w * (i as f32 + 0.5) / k as f32))
+        .collect();
+    let out = CTensor::from_vec(raw.repeat(k), (k, 4), &Device::Cpu).unwrap();
+    let a = Tensor::from_f32(&[k, 2], acts).unwrap();
+    let (logp, ent) = head
+        .log_prob_entropy(&out, None, &head.targets(&a.view(), &rows).unwrap())
+        .unwrap();
+    let (logp, ent) = (to_vec(&logp).unwrap(), to_vec(&ent).unwrap());
+    for i in [0, k / 3, k - 1] {
+        assert!((logp[i] - one_logp[0][i] - one_logp[1][i]).abs() < 1e-4);
+    }
+    assert!((ent[0] as f64 - one_ent[0] - one_ent[1]).abs() < 1e-4);
+    // Samples: seeded, inside the bounds, averaging to the deterministic action.
+    let n = 20_000;
+    let flat = raw.repeat(n);
+    let mut g = ChaCha8Rng::seed_from_u64(11);
+    let draws = head.choose(&flat, &[], n, Some(&mut g)).unwrap();
+    let mut g2 = ChaCha8Rng::seed_from_u64(11);
+    assert!(draws.bitwise_eq(&head.choose(&flat, &[], n, Some(&mut g2)).unwrap()));
+    let det = head.choose(&raw, &[], 1, None).unwrap();
+    let det = det.as_f32().unwrap();
+    let d = draws.as_f32().unwrap();
+    for j in 0..2 {
+        let (lo, w) = bounds[j];
+        let m = d.iter().skip(j).step_by(2).map(|&v| v as f64).sum::<f64>() / n as f64;
+        assert!(d.iter().skip(j).step_by(2).all(|&v| v >= lo && v <= lo + w));
+        let want = lo + w * alpha[j] / (alpha[j] + beta[j]);
+        assert!((det[j] - want).abs() < 1e-6);
+        assert!(
+            (m - want as f64).abs() < 0.01 * w as f64,
+            "element {j}: sample mean {m} vs {want}"
+        );
+    }
+    let open = Space::uniform_box(&[1], DType::F32, f64::NEG_INFINITY, f64::INFINITY);
+    let err = Head::new(&open, BoxHead::Beta).unwrap_err().to_string();
+    assert!(err.contains("box_head") && err.contains("bounded"), "{err}");
+}
+
+/// PPO with the Beta head learns the continuous bandit's best action too.
+#[test]
+fn beta_head_learns_a_continuous_bandit() {
+    let cfg = PpoConfig {
+        learning_rate: 3e-3,
+        num_minibatches: 4,
+        update_epochs: 4,
+        box_head: BoxHead::Beta,
+        ..PpoConfig::latent()
+    };
+    let mut p = Ppo::new(
+        Kind::Latent,
+        cfg,
+        &ctx(vector(1), Space::uniform_box(&[1], DType::F32, -1.0, 1.0)),
+    )
+    .unwrap();
+    let x = Tensor::from_f32(&[1, 1], vec![1.0]).unwrap();
+    let det = |p: &mut Ppo| {
+        p.act(x.view(), ActMode::Deterministic)
+            .unwrap()
+            .actions
+            .as_f32()
+            .unwrap()[0]
+    };
+    let before = det(&mut p);
+    for it in 0..40 {
+        let batch = bandit_rollout(&mut p, it, 16, 8);
+        let m = p.learn(&batch).unwrap();
+        for (k, v) in &m {
+            assert!(v.is_finite() || k == "explained_variance", "{k} = {v}");
+        }
+    }
+    let after = det(&mut p);
+    assert!(
+        (after - 0.5).abs() < 0.1,
+        "mean action {before} -> {after}, should approach 0.5"
+    );
+    // A checkpoint of a Beta policy loads back into one and acts the same.
+    let dir = tempfile::tempdir().unwrap();
+    p.save(&dir.path().join("p.ckpt")).unwrap();
+    let mut q = Ppo::new(
+        Kind::Latent,
+        PpoConfig {
+            box_head: BoxHead::Beta,
+            ..PpoConfig::latent()
+        },
+        &ctx(vector(1), Space::uniform_box(&[1], DType::F32, -1.0, 1.0)),
+    )
+    .unwrap();
+    q.load(&dir.path().join("p.ckpt")).unwrap();
+    assert_eq!(det(&mut q), after);
+}
+
 /// Categorical log-probabilities and entropies against log-softmax by hand, with a `start`.
 #[test]
 fn categorical_log_prob_by_hand() {
-    let head = Head::new(&Space::Discrete { n: 3, start: 5 }).unwrap();
+    let head = Head::new(&Space::Discrete { n: 3, start: 5 }, BoxHead::SquashedGaussian).unwrap();
     let logits = [1.0f32, 2.0, 0.5];
     let out = CTensor::from_vec(logits.to_vec(), (1, 3), &Device::Cpu).unwrap();
     let a = Tensor::from_i64(&[1], vec![6]).unwrap();

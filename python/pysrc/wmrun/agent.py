@@ -19,6 +19,7 @@ so call ``reset()`` at every episode's start.
 """
 
 import json
+import math
 import os
 
 import numpy as np
@@ -191,6 +192,8 @@ class _Policy:
                 at += size
             acts = np.stack(picks, axis=1).astype(np.int64)
             return acts.reshape((b, *head["shape"])), logp
+        if head["type"] == "beta":
+            return self._beta_act(out, head)
         mu = out.astype(np.float32)
         acts = mu.copy()
         for j, sq in enumerate(head["squash"]):
@@ -198,6 +201,29 @@ class _Policy:
                 c, s = sq
                 acts[:, j] = np.clip(c + s * np.tanh(mu[:, j]), c - s, c + s)
         return acts.reshape((b, *head["shape"])), self._gaussian_log_prob(mu, acts.reshape(b, -1))
+
+    @staticmethod
+    def _beta_act(out, head):
+        """As wmrun's Beta head: concentrations 1 + softplus of the actor's two halves, the
+        action the scaled mean; its log-probability that of the action kept 1e-6 inside the
+        bounds."""
+        b, n = out.shape[0], len(head["bounds"])
+        raw = out.astype(np.float32)
+
+        def conc(r):
+            return (1.0 + np.maximum(r, 0.0) + np.log1p(np.exp(-np.abs(r)))).astype(np.float32)
+
+        alpha, beta = conc(raw[:, :n]), conc(raw[:, n : 2 * n])
+        acts = np.empty((b, n), dtype=np.float32)
+        logp = np.zeros(b, dtype=np.float64)
+        for j, (lo, w) in enumerate(head["bounds"]):
+            lo, w = np.float32(lo), np.float32(w)
+            acts[:, j] = np.clip(lo + w * (alpha[:, j] / (alpha[:, j] + beta[:, j])), lo, lo + w)
+            x = np.clip((acts[:, j].astype(np.float64) - lo) / w, 1e-6, 1.0 - 1e-6)
+            a, bb = alpha[:, j].astype(np.float64), beta[:, j].astype(np.float64)
+            ln_b = np.array([math.lgamma(p) + math.lgamma(q) - math.lgamma(p + q) for p, q in zip(a, bb)])
+            logp += (a - 1.0) * np.log(x) + (bb - 1.0) * np.log1p(-x) - ln_b - np.log(w)
+        return acts.reshape((b, *head["shape"])), logp
 
     def _gaussian_log_prob(self, mu, acts):
         """As wmrun's head: the action's pre-squash value (its tanh clamped 1e-6 inside the
