@@ -2,7 +2,7 @@
 
     python benches/driving.py OUT_PREFIX RUN_DIR [RUN_DIR ...]
 
-Each RUN_DIR is a `wmrun train` run with `run.eval_every` set (its metrics.jsonl has
+Each RUN_DIR is a `wmrun train` run with `eval.every` set (its metrics.jsonl has
 `eval/return_mean` lines, `frames` and `wall_time_s`; wall time excludes the evaluations).
 Runs whose names differ only in a trailing `-s<seed>` are one configuration: the plot shows
 their mean with the min-max band, the table one row per run. Writes OUT_PREFIX.png (eval mean

@@ -9,7 +9,7 @@
 #
 # Runs (name: command):
 #   latent-sN: wmrun --env carracing --policy ppo-latent --seed N            (N = 0, 1, 2)
-#   paper-sN:  ... --preset paper --set run.total_steps=1976000 --set run.eval_every=5
+#   paper-sN:  ... --preset paper --set run.total_steps=1976000 --set eval.every=5
 #              (no action repeat: 2M frames less 24 pretraining episodes)
 #   pixels-sN: wmrun --env carracing --policy ppo-pixels --seed N
 # Hours on 2 cores: a latent run takes about 16 minutes, a paper one about an hour, a pixel
@@ -36,7 +36,7 @@ for name in $RUNS; do
   fi
   case "$kind" in
     latent) args=(--env carracing --policy ppo-latent) ;;
-    paper) args=(--env carracing --policy ppo-latent --preset paper --set run.total_steps=1976000 --set run.eval_every=5) ;;
+    paper) args=(--env carracing --policy ppo-latent --preset paper --set run.total_steps=1976000 --set eval.every=5) ;;
     pixels) args=(--env carracing --policy ppo-pixels) ;;
     *) echo "unknown run $name" >&2; exit 2 ;;
   esac

@@ -2,7 +2,7 @@
 //! the registry with every plugin config resolved; the envs it trains on; and the checks of
 //! what its plugins return before the host uses it.
 
-use crate::config::{RunConfig, RunSection};
+use crate::config::RunConfig;
 use crate::registry::Registry;
 use std::path::Path;
 use wm_core::{
@@ -47,11 +47,12 @@ pub fn training_envs(
     })
 }
 
-/// How many times a run of `run` calls `Policy::learn`: one update per iteration of
+/// How many times a run of `config` calls `Policy::learn`: one update per iteration of
 /// `num_envs x rollout_steps` decisions, two with imagination.
-pub fn planned_updates(run: &RunSection) -> u64 {
+pub fn planned_updates(config: &RunConfig) -> u64 {
+    let run = &config.run;
     let per_iter = (run.num_envs * run.rollout_steps).max(1) as u64;
-    run.total_steps.div_ceil(per_iter) * if run.imagination { 2 } else { 1 }
+    run.total_steps.div_ceil(per_iter) * if config.imagination.enabled { 2 } else { 1 }
 }
 
 /// Builds the world model and policy of a config for an env of `spec`, resolving every
@@ -89,10 +90,10 @@ pub fn make_agent(registry: &Registry, config: &mut RunConfig, spec: &EnvSpec) -
             ),
         ));
     }
-    if config.run.imagination && world_model.is_none() {
+    if config.imagination.enabled && world_model.is_none() {
         return Err(Error::config(
-            "run.imagination",
-            "imagined rollouts need a world model: set [world_model] (or --world-model), or run.imagination = false",
+            "imagination.enabled",
+            "imagined rollouts need a world model: set [world_model] (or --world-model), or imagination.enabled = false",
         ));
     }
     let (pentry, policy_config) = registry
@@ -105,7 +106,7 @@ pub fn make_agent(registry: &Registry, config: &mut RunConfig, spec: &EnvSpec) -
         input_space,
         action_space: spec.action_space.clone(),
         seed: config.run.seed,
-        planned_updates: Some(planned_updates(&config.run)),
+        planned_updates: Some(planned_updates(config)),
     };
     let policy = pentry
         .make_policy(&config.policy.config, &pctx)

@@ -119,7 +119,7 @@ pub(crate) struct TrainerState {
     /// `[N, S]` world-model states, flattened (empty without a world model).
     pub(crate) wm_state: Vec<f32>,
     pub(crate) wall_time_s: f64,
-    /// The best evaluation mean so far (`run.eval_every`), whose agent is `checkpoints/best`.
+    /// The best evaluation mean so far (`eval.every`), whose agent is `checkpoints/best`.
     #[serde(default)]
     pub(crate) best_eval: Option<f64>,
     /// Seconds spent in evaluations during training (not in `wall_time_s`).

@@ -6,6 +6,9 @@
 //! seed = 1
 //! total_steps = 20000
 //!
+//! [pretrain]           # phase 0 (PretrainSection); likewise [world_model_training],
+//! episodes = 60        # [imagination] and [eval]: host tables, every key optional
+//!
 //! [env]                # `name` picks the plugin; every other key is the plugin's config
 //! name = "reach"
 //! discrete = true
@@ -40,17 +43,6 @@ pub struct RunSection {
     pub total_steps: u64,
     /// Steps per env between two learning updates. Default 128.
     pub rollout_steps: usize,
-    /// Train the world model every this many iterations (0 = never). Default 1.
-    pub world_model_every: usize,
-    /// World-model updates stop once the run has taken this many env steps (0 = never stop),
-    /// so the policy's inputs hold still for the rest of the run. Default 0.
-    pub world_model_until: u64,
-    /// Windows of the pretraining data (`<run>/pretrain/data`, or the `data` folder beside
-    /// `run.world_model_checkpoint`) mixed into each world-model update, per window of the
-    /// rollout: 1.0 trains on as many old windows as new ones, so the model keeps what the
-    /// Brownian episodes showed it (off the road, spins) while it learns the policy's frames.
-    /// Default 0 (the rollout alone).
-    pub world_model_replay: f64,
     /// Save checkpoints every this many iterations (and always at the end). Default 10.
     pub checkpoint_every: usize,
     /// Episodes averaged in the reported mean return. Default 100.
@@ -63,48 +55,10 @@ pub struct RunSection {
     /// Which preset: `driving` (the recipe that drives, default) or `paper` (the paper's
     /// loop); see [`crate::presets`]. `--preset NAME` sets it.
     pub preset: String,
-    /// Load this world-model checkpoint before training (skips pretraining). Default none.
-    pub world_model_checkpoint: Option<String>,
-    /// Brownian episodes recorded to pretrain the world model before PPO (0 = no
-    /// pretraining). Default 0 (the `ppo-latent` preset on pixel envs sets it).
-    pub pretrain_episodes: usize,
-    /// Most epochs of the VAE in pretraining (paper: one). Default 1.
-    pub pretrain_vae_epochs: usize,
-    /// Most epochs of the LSTM in pretraining (paper: one). Default 1.
-    pub pretrain_rnn_epochs: usize,
-    /// Steps per training sequence of the world model (pretraining and updates). Default 32.
-    pub world_model_seq_len: usize,
-    /// Sequences per world-model batch. Default 16.
-    pub world_model_batch: usize,
-    /// PPO on imagined rollouts in the world model as well. Default false (the
-    /// `ppo-latent` preset with a world model sets it).
-    pub imagination: bool,
-    /// Steps of an imagined rollout (the critic's value is added at the horizon). Default 10.
-    pub imagination_horizon: usize,
-    /// Imagined rollouts per iteration, each from a real state of the last rollout. Default 64.
-    pub imagination_starts: usize,
-    /// Temperature of the next-latent sampling in imagination. Default 1.0.
-    pub imagination_temperature: f64,
-    /// Predicted done probability above which an imagined episode terminates. Default 0.5.
-    pub imagination_done_threshold: f64,
     /// End a training episode (as truncated, so it is bootstrapped) after this many env steps
     /// in a row without a positive reward (carracing: without a new tile); 0 = never.
     /// Evaluation always runs the unmodified env. Default 0 (the carracing presets set it).
     pub stall_steps: u64,
-    /// Evaluate the deterministic policy every this many iterations (and at the end) on
-    /// `eval_episodes` held-out tracks (`eval/...` metrics; the best-scoring agent is kept
-    /// as `checkpoints/best`); 0 = never. Default 0 (the carracing presets set it).
-    pub eval_every: usize,
-    /// Episodes of each evaluation during training. Default 20.
-    pub eval_episodes: usize,
-    /// Seed of the first evaluation episode during training (episode i: `eval_seed + i`),
-    /// apart from training seeds and from `wmrun eval`'s default range. Default 2,000,000.
-    pub eval_seed: u64,
-    /// Record the first episode of each evaluation during training as an animated GIF,
-    /// `<run>/eval/iter-NNNNNNNN.gif`, also logged to TensorBoard (`eval/episode`, played in its
-    /// image dashboard), to watch the agent improve (the env must render).
-    /// Default false (the carracing presets set it).
-    pub eval_record: bool,
     /// Write TensorBoard event files into `<run>/tensorboard`. Default true.
     pub tensorboard: bool,
     /// Rollout workers in other processes or on other machines (`[run.workers]`).
@@ -144,6 +98,150 @@ pub struct WorkersSection {
     pub max_staleness: u64,
 }
 
+/// Phase 0 (TOML `[pretrain]`): the world model trained on Brownian episodes before PPO.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainSection {
+    /// Brownian episodes recorded to pretrain the world model before PPO (0 = no
+    /// pretraining). Default 0 (the `ppo-latent` preset on pixel envs sets it).
+    pub episodes: usize,
+    /// Most epochs of the VAE in pretraining (paper: one). Default 1.
+    pub vae_epochs: usize,
+    /// Most epochs of the LSTM in pretraining (paper: one). Default 1.
+    pub rnn_epochs: usize,
+    /// A world-model checkpoint to start from instead of pretraining (its `data` folder, if
+    /// any, is what refits replay). Default none.
+    pub checkpoint: Option<String>,
+}
+
+impl Default for PretrainSection {
+    fn default() -> Self {
+        PretrainSection {
+            episodes: 0,
+            vae_epochs: 1,
+            rnn_epochs: 1,
+            checkpoint: None,
+        }
+    }
+}
+
+/// How the world model is trained, in pretraining and in the refits during the run (TOML
+/// `[world_model_training]`; the model itself is `[world_model]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldModelTrainingSection {
+    /// Refit the world model every this many iterations (0 = never). Default 1.
+    pub every: usize,
+    /// Refits stop once the run has taken this many env steps (0 = never stop), so the
+    /// policy's inputs hold still for the rest of the run. Default 0.
+    pub until: u64,
+    /// Windows of the pretraining data (`<run>/pretrain/data`, or the `data` folder beside
+    /// `pretrain.checkpoint`) mixed into each refit, per window of the rollout: 1.0 trains on
+    /// as many old windows as new ones, so the model keeps what the Brownian episodes showed
+    /// it (off the road, spins) while it learns the policy's frames. Default 0 (the rollout
+    /// alone).
+    pub replay: f64,
+    /// Steps per training sequence (pretraining and refits). Default 32.
+    pub seq_len: usize,
+    /// Sequences per batch. Default 16.
+    pub batch: usize,
+}
+
+impl Default for WorldModelTrainingSection {
+    fn default() -> Self {
+        WorldModelTrainingSection {
+            every: 1,
+            until: 0,
+            replay: 0.0,
+            seq_len: 32,
+            batch: 16,
+        }
+    }
+}
+
+/// PPO on imagined rollouts in the world model (TOML `[imagination]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImaginationSection {
+    /// Learn from imagined rollouts as well as real ones. Default false (the `paper` preset
+    /// sets it).
+    pub enabled: bool,
+    /// Steps of an imagined rollout (the critic's value is added at the horizon). Default 10.
+    pub horizon: usize,
+    /// Imagined rollouts per iteration, each from a real state of the last rollout. Default 64.
+    pub starts: usize,
+    /// Temperature of the next-latent sampling. Default 1.0.
+    pub temperature: f64,
+    /// Predicted done probability above which an imagined episode terminates. Default 0.5.
+    pub done_threshold: f64,
+}
+
+impl Default for ImaginationSection {
+    fn default() -> Self {
+        ImaginationSection {
+            enabled: false,
+            horizon: 10,
+            starts: 64,
+            temperature: 1.0,
+            done_threshold: 0.5,
+        }
+    }
+}
+
+/// Evaluations during training (TOML `[eval]`; `wmrun eval` has its own flags).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSection {
+    /// Evaluate the deterministic policy every this many iterations (and at the end) on
+    /// `episodes` held-out tracks (`eval/...` metrics; the best-scoring agent is kept as
+    /// `checkpoints/best`); 0 = never. Default 0 (the carracing presets set it).
+    pub every: usize,
+    /// Episodes of each evaluation. Default 20.
+    pub episodes: usize,
+    /// Seed of the first evaluation episode (episode i: `seed + i`), apart from training
+    /// seeds and from `wmrun eval`'s default range. Default 2,000,000.
+    pub seed: u64,
+    /// Record the first episode of each evaluation as an animated GIF,
+    /// `<run>/eval/iter-NNNNNNNN.gif`, also logged to TensorBoard (`eval/episode`, played in
+    /// its image dashboard), to watch the agent improve (the env must render). Default false
+    /// (the carracing presets set it).
+    pub record: bool,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        EvalSection {
+            every: 0,
+            episodes: 20,
+            seed: 2_000_000,
+            record: false,
+        }
+    }
+}
+
+/// The keys that left `[run]` for a table of their own: `(old key in [run], new dotted key)`.
+/// An old key is an error naming its new place.
+pub const MOVED_KEYS: [(&str, &str); 18] = [
+    ("pretrain_episodes", "pretrain.episodes"),
+    ("pretrain_vae_epochs", "pretrain.vae_epochs"),
+    ("pretrain_rnn_epochs", "pretrain.rnn_epochs"),
+    ("world_model_checkpoint", "pretrain.checkpoint"),
+    ("world_model_every", "world_model_training.every"),
+    ("world_model_until", "world_model_training.until"),
+    ("world_model_replay", "world_model_training.replay"),
+    ("world_model_seq_len", "world_model_training.seq_len"),
+    ("world_model_batch", "world_model_training.batch"),
+    ("imagination", "imagination.enabled"),
+    ("imagination_horizon", "imagination.horizon"),
+    ("imagination_starts", "imagination.starts"),
+    ("imagination_temperature", "imagination.temperature"),
+    ("imagination_done_threshold", "imagination.done_threshold"),
+    ("eval_every", "eval.every"),
+    ("eval_episodes", "eval.episodes"),
+    ("eval_seed", "eval.seed"),
+    ("eval_record", "eval.record"),
+];
+
 impl Default for WorkersSection {
     fn default() -> Self {
         WorkersSection {
@@ -170,90 +268,73 @@ impl Default for RunSection {
             env_threads: 1,
             total_steps: 20_000,
             rollout_steps: 128,
-            world_model_every: 1,
-            world_model_until: 0,
-            world_model_replay: 0.0,
             checkpoint_every: 10,
             return_window: 100,
             progress: true,
             presets: true,
             preset: "driving".into(),
-            world_model_checkpoint: None,
-            pretrain_episodes: 0,
-            pretrain_vae_epochs: 1,
-            pretrain_rnn_epochs: 1,
-            world_model_seq_len: 32,
-            world_model_batch: 16,
-            imagination: false,
-            imagination_horizon: 10,
-            imagination_starts: 64,
-            imagination_temperature: 1.0,
-            imagination_done_threshold: 0.5,
             stall_steps: 0,
-            eval_every: 0,
-            eval_episodes: 20,
-            eval_seed: 2_000_000,
-            eval_record: false,
             tensorboard: true,
             workers: WorkersSection::default(),
         }
     }
 }
 
-impl RunSection {
-    fn validate(&self) -> Result<()> {
-        let positive = [
-            ("num_envs", self.num_envs),
-            ("rollout_steps", self.rollout_steps),
-            ("env_threads", self.env_threads),
-            ("return_window", self.return_window),
-            ("world_model_seq_len", self.world_model_seq_len),
-            ("world_model_batch", self.world_model_batch),
-            ("imagination_horizon", self.imagination_horizon),
-            ("imagination_starts", self.imagination_starts),
-            ("eval_episodes", self.eval_episodes),
-        ];
-        for (k, v) in positive {
-            if v == 0 {
-                return Err(Error::config(format!("run.{k}"), "must be at least 1"));
-            }
+/// Checks the host tables of a config: counts that must be positive, known presets,
+/// numbers in range. Each error names its key.
+fn validate(c: &RunConfig) -> Result<()> {
+    let (run, wmt, im) = (&c.run, &c.world_model_training, &c.imagination);
+    let positive = [
+        ("run.num_envs", run.num_envs),
+        ("run.rollout_steps", run.rollout_steps),
+        ("run.env_threads", run.env_threads),
+        ("run.return_window", run.return_window),
+        ("world_model_training.seq_len", wmt.seq_len),
+        ("world_model_training.batch", wmt.batch),
+        ("imagination.horizon", im.horizon),
+        ("imagination.starts", im.starts),
+        ("eval.episodes", c.eval.episodes),
+    ];
+    for (k, v) in positive {
+        if v == 0 {
+            return Err(Error::config(k, "must be at least 1"));
         }
-        if !crate::presets::NAMES.contains(&self.preset.as_str()) {
-            return Err(Error::config(
-                "run.preset",
-                format!(
-                    "unknown preset `{}` (expected one of: {})",
-                    self.preset,
-                    crate::presets::NAMES.join(", ")
-                ),
-            ));
-        }
-        if self.total_steps == 0 {
-            return Err(Error::config("run.total_steps", "must be at least 1"));
-        }
-        if !(self.imagination_temperature.is_finite() && self.imagination_temperature > 0.0) {
-            return Err(Error::config("run.imagination_temperature", "must be > 0"));
-        }
-        let w = &self.workers;
-        for (k, v) in [("timeout_s", w.timeout_s), ("wait_s", w.wait_s)] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(Error::config(
-                    format!("run.workers.{k}"),
-                    "must be a positive number of seconds",
-                ));
-            }
-        }
-        if !(self.world_model_replay.is_finite() && self.world_model_replay >= 0.0) {
-            return Err(Error::config(
-                "run.world_model_replay",
-                "must be a number >= 0 (old windows per new window; 0 = none)",
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.imagination_done_threshold) {
-            return Err(Error::config("run.imagination_done_threshold", "must be in [0, 1]"));
-        }
-        Ok(())
     }
+    if !crate::presets::NAMES.contains(&run.preset.as_str()) {
+        return Err(Error::config(
+            "run.preset",
+            format!(
+                "unknown preset `{}` (expected one of: {})",
+                run.preset,
+                crate::presets::NAMES.join(", ")
+            ),
+        ));
+    }
+    if run.total_steps == 0 {
+        return Err(Error::config("run.total_steps", "must be at least 1"));
+    }
+    if !(im.temperature.is_finite() && im.temperature > 0.0) {
+        return Err(Error::config("imagination.temperature", "must be > 0"));
+    }
+    let w = &run.workers;
+    for (k, v) in [("timeout_s", w.timeout_s), ("wait_s", w.wait_s)] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(Error::config(
+                format!("run.workers.{k}"),
+                "must be a positive number of seconds",
+            ));
+        }
+    }
+    if !(wmt.replay.is_finite() && wmt.replay >= 0.0) {
+        return Err(Error::config(
+            "world_model_training.replay",
+            "must be a number >= 0 (old windows per new window; 0 = none)",
+        ));
+    }
+    if !(0.0..=1.0).contains(&im.done_threshold) {
+        return Err(Error::config("imagination.done_threshold", "must be in [0, 1]"));
+    }
+    Ok(())
 }
 
 /// A plugin section: the plugin's name and its own config (every other key of the section).
@@ -268,8 +349,16 @@ pub struct PluginSection {
 /// A whole run configuration.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunConfig {
-    /// Host settings.
+    /// Host settings: where, how many envs and steps, checkpoints, workers.
     pub run: RunSection,
+    /// Phase 0: the world model's pretraining.
+    pub pretrain: PretrainSection,
+    /// How the world model is trained (pretraining and refits).
+    pub world_model_training: WorldModelTrainingSection,
+    /// PPO on imagined rollouts.
+    pub imagination: ImaginationSection,
+    /// Evaluations during training.
+    pub eval: EvalSection,
     /// The env.
     pub env: PluginSection,
     /// The policy.
@@ -291,7 +380,42 @@ pub struct Overrides {
     pub sets: Vec<String>,
 }
 
-const SECTIONS: [&str; 4] = ["run", "env", "policy", "world_model"];
+const SECTIONS: [&str; 8] = [
+    "run",
+    "pretrain",
+    "world_model_training",
+    "imagination",
+    "eval",
+    "env",
+    "policy",
+    "world_model",
+];
+
+/// Parses host table `key` of `table` (absent: its defaults), errors naming `key.field`.
+fn host_section<T: serde::de::DeserializeOwned>(table: &mut toml::Table, key: &str) -> Result<T> {
+    let json = toml_to_json(table.remove(key).unwrap_or(toml::Value::Table(Default::default())));
+    parse_config(&json).map_err(|e| e.in_section(key))
+}
+
+/// An error for a key of `[run]` that moved to a table of its own (see [`MOVED_KEYS`]).
+fn moved_key(table: &toml::Table) -> Result<()> {
+    let Some(run) = table.get("run").and_then(|r| r.as_table()) else {
+        return Ok(());
+    };
+    for (old, new) in MOVED_KEYS {
+        if run.contains_key(old) {
+            let (section, key) = new.split_once('.').unwrap_or((new, ""));
+            return Err(Error::config(
+                format!("run.{old}"),
+                format!(
+                    "has moved: it is now `{new}` (`{key}` in the `[{section}]` table; `--set {new}=...`); \
+                     a run directory written before the move needs its config.toml changed the same way"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
 
 /// Parses a `--set` value as TOML (numbers, booleans, arrays, quoted strings); anything
 /// that is not valid TOML is taken as a plain string.
@@ -382,6 +506,7 @@ impl RunConfig {
                 .ok_or_else(|| Error::config(s.as_str(), "--set wants key=value"))?;
             set_dotted(&mut table, k.trim(), parse_value(v.trim()))?;
         }
+        moved_key(&table)?;
         let presets_on = match table.get("run").and_then(|r| r.get("presets")) {
             None => true,
             Some(toml::Value::Boolean(b)) => *b,
@@ -423,9 +548,11 @@ impl RunConfig {
                 format!("unknown section (expected one of: {})", SECTIONS.join(", ")),
             ));
         }
-        let run_json = toml_to_json(table.remove("run").unwrap_or(toml::Value::Table(Default::default())));
-        let run: RunSection = parse_config(&run_json).map_err(|e| e.in_section("run"))?;
-        run.validate()?;
+        let run: RunSection = host_section(&mut table, "run")?;
+        let pretrain: PretrainSection = host_section(&mut table, "pretrain")?;
+        let world_model_training: WorldModelTrainingSection = host_section(&mut table, "world_model_training")?;
+        let imagination: ImaginationSection = host_section(&mut table, "imagination")?;
+        let eval: EvalSection = host_section(&mut table, "eval")?;
         let env = plugin_section(&mut table, "env", o.env.clone())?
             .ok_or_else(|| Error::config("env.name", "no env given: pass --env NAME or set [env] name"))?;
         let policy = plugin_section(&mut table, "policy", o.policy.clone())?.ok_or_else(|| {
@@ -439,12 +566,18 @@ impl RunConfig {
         if o.world_model.as_deref() == Some("none") {
             world_model = None;
         }
-        Ok(RunConfig {
+        let config = RunConfig {
             run,
+            pretrain,
+            world_model_training,
+            imagination,
+            eval,
             env,
             policy,
             world_model,
-        })
+        };
+        validate(&config)?;
+        Ok(config)
     }
 
     /// Reads a TOML file (if given) and applies the overrides.
@@ -476,10 +609,15 @@ impl RunConfig {
     /// The config as TOML, every plugin section replaced by its resolved form.
     pub fn to_toml(&self) -> Result<String> {
         let mut root = toml::Table::new();
+        let table = |v: Result<toml::Value, toml::ser::Error>| v.map_err(|e| Error::other(e.to_string()));
+        root.insert("run".into(), table(toml::Value::try_from(&self.run))?);
+        root.insert("pretrain".into(), table(toml::Value::try_from(&self.pretrain))?);
         root.insert(
-            "run".into(),
-            toml::Value::try_from(&self.run).map_err(|e| Error::other(e.to_string()))?,
+            "world_model_training".into(),
+            table(toml::Value::try_from(&self.world_model_training))?,
         );
+        root.insert("imagination".into(), table(toml::Value::try_from(&self.imagination))?);
+        root.insert("eval".into(), table(toml::Value::try_from(&self.eval))?);
         let mut put = |key: &str, s: &PluginSection| -> Result<()> {
             let mut t = toml::Table::new();
             t.insert("name".into(), toml::Value::String(s.name.clone()));
@@ -561,6 +699,49 @@ mod tests {
         assert!(e.to_string().contains("--env"), "{e}");
         let e = RunConfig::from_toml_str("[run]\nnum_envs = 0\n", &names("reach", "random")).unwrap_err();
         assert!(matches!(&e, Error::Config { key, .. } if key == "run.num_envs"), "{e}");
+    }
+
+    /// Every key that left `[run]` is an error naming its new place, in a file and in
+    /// `--set`; the new key works.
+    #[test]
+    fn moved_keys_name_their_new_place() {
+        for (old, new) in MOVED_KEYS {
+            let mut o = names("reach", "random");
+            o.sets = vec![format!("run.{old}=1")];
+            let e = RunConfig::from_toml_str("", &o).unwrap_err();
+            assert!(
+                matches!(&e, Error::Config { key, .. } if *key == format!("run.{old}")) && e.to_string().contains(new),
+                "{e}"
+            );
+            let (section, key) = new.split_once('.').unwrap();
+            let e = RunConfig::from_toml_str(&format!("[run]\n{old} = 1\n"), &names("reach", "random")).unwrap_err();
+            assert!(e.to_string().contains(&format!("[{section}]")), "{e}");
+            let _ = key;
+        }
+        let mut o = names("reach", "random");
+        o.sets = vec![
+            "pretrain.episodes=3".into(),
+            "world_model_training.every=2".into(),
+            "imagination.enabled=true".into(),
+            "eval.every=4".into(),
+        ];
+        let c = RunConfig::from_toml_str("", &o).unwrap();
+        assert_eq!(
+            (
+                c.pretrain.episodes,
+                c.world_model_training.every,
+                c.imagination.enabled,
+                c.eval.every
+            ),
+            (3, 2, true, 4)
+        );
+        let e = RunConfig::from_toml_str("[eval]\nevry = 1\n", &names("reach", "random")).unwrap_err();
+        assert!(matches!(&e, Error::Config { key, .. } if key == "eval.evry"), "{e}");
+        let e = RunConfig::from_toml_str("[imagination]\nhorizon = 0\n", &names("reach", "random")).unwrap_err();
+        assert!(
+            matches!(&e, Error::Config { key, .. } if key == "imagination.horizon"),
+            "{e}"
+        );
     }
 
     #[test]

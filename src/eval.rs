@@ -231,9 +231,9 @@ fn training_seeds(config: &RunConfig, ckpt: &Path) -> HashSet<u64> {
             seeds.insert(episode_seed(config.run.seed, i, k));
         }
     }
-    if config.run.pretrain_episodes > 0 {
+    if config.pretrain.episodes > 0 {
         let base = config.run.seed ^ 0x7072_6574;
-        for i in 0..config.run.num_envs.min(config.run.pretrain_episodes) {
+        for i in 0..config.run.num_envs.min(config.pretrain.episodes) {
             seeds.insert(base.wrapping_add(i as u64));
         }
     }

@@ -14,12 +14,12 @@ pub(crate) fn imagine(
     agent: &mut Agent,
     d: &RealData,
     n: usize,
-    run: &crate::config::RunSection,
+    run: &crate::config::ImaginationSection,
     rng: &mut ChaCha8Rng,
 ) -> Result<TensorDict> {
     let wm = agent.world_model.as_mut().expect("imagination needs a world model");
     let action_space = wm.spec().action_space;
-    let (h, m) = (run.imagination_horizon, run.imagination_starts);
+    let (h, m) = (run.horizon, run.starts);
     let t_len = d.latents.len();
     let pick = |rng: &mut ChaCha8Rng| (rng.random_range(0..t_len), rng.random_range(0..n));
     let starts: Vec<(usize, usize)> = (0..m).map(|_| pick(rng)).collect();
@@ -35,12 +35,8 @@ pub(crate) fn imagine(
         let out = agent.policy.act(f.view(), ActMode::Stochastic { seed: rng.random() })?;
         crate::agent::check_act(&out, m, &action_space)?;
         let p = wm.predict(s.view(), z.view(), out.actions.view())?;
-        let next = wm.sample(&p, run.imagination_temperature as f32, rng.random())?;
-        let ended: Vec<bool> = p
-            .done
-            .iter()
-            .map(|&q| q as f64 > run.imagination_done_threshold)
-            .collect();
+        let next = wm.sample(&p, run.temperature as f32, rng.random())?;
+        let ended: Vec<bool> = p.done.iter().map(|&q| q as f64 > run.done_threshold).collect();
         if let Some(i) = p.reward.iter().position(|r| !r.is_finite()) {
             return Err(Error::InvalidValue(format!(
                 "the world model predicted a reward of {} in imagination (row {i})",

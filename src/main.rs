@@ -243,7 +243,7 @@ struct EvalArgs {
     #[arg(long)]
     stochastic: bool,
     /// Which checkpoint: `latest` (default) or `best` (the best-scoring one of the evaluations
-    /// during training, `run.eval_every`), or a directory name under `checkpoints/`.
+    /// during training, `eval.every`), or a directory name under `checkpoints/`.
     #[arg(long, default_value = "latest")]
     checkpoint: String,
     /// Where to write the report as JSON (default: eval.json in the run directory).

@@ -13,24 +13,16 @@
 //!
 //! A world model other than `vae-mdnrnn` chosen by the user (`--world-model`, or a
 //! `[world_model]` section naming another) drops the preset's `[world_model]` section and its
-//! world-model run keys; `--world-model none` drops them too.
+//! world-model tables (`[pretrain]`, `[world_model_training]`, `[imagination]`);
+//! `--world-model none` drops them too.
 
 use wm_core::{Error, Result};
 
 /// The preset names `run.preset` takes.
 pub const NAMES: [&str; 2] = ["driving", "paper"];
 
-/// The run keys that only make sense with the preset's world model.
-const WORLD_MODEL_KEYS: [&str; 8] = [
-    "pretrain_episodes",
-    "pretrain_vae_epochs",
-    "pretrain_rnn_epochs",
-    "world_model_every",
-    "world_model_until",
-    "world_model_replay",
-    "imagination",
-    "world_model_seq_len",
-];
+/// The tables that only make sense with the preset's world model.
+const WORLD_MODEL_TABLES: [&str; 3] = ["pretrain", "world_model_training", "imagination"];
 
 /// The text of the preset file for `env`, `policy` and preset `name` (`None`: no preset).
 pub fn file(env: &str, policy: &str, name: &str) -> Result<Option<(&'static str, &'static str)>> {
@@ -75,8 +67,8 @@ pub fn preset(env: &str, policy: &str, world_model: Option<&str>, name: &str) ->
     let gym_latent = env.starts_with("gym:CarRacing") && policy == "ppo-latent";
     if gym_latent && world_model.is_none() {
         let extra: toml::Table = toml::from_str(
-            "[run]\nworld_model_every = 10\nimagination = true\npretrain_episodes = 24\n\
-             [world_model]\nname = \"vae-mdnrnn\"\n",
+            "[world_model_training]\nevery = 10\n[imagination]\nenabled = true\n\
+             [pretrain]\nepisodes = 24\n[world_model]\nname = \"vae-mdnrnn\"\n",
         )
         .expect("valid TOML");
         for (k, v) in extra {
@@ -89,11 +81,8 @@ pub fn preset(env: &str, policy: &str, world_model: Option<&str>, name: &str) ->
         }
     }
     if world_model.is_some_and(|w| w != "vae-mdnrnn") {
-        table.remove("world_model");
-        if let Some(toml::Value::Table(run)) = table.get_mut("run") {
-            for k in WORLD_MODEL_KEYS {
-                run.remove(k);
-            }
+        for k in ["world_model"].into_iter().chain(WORLD_MODEL_TABLES) {
+            table.remove(k);
         }
     }
     Ok(table)
@@ -131,10 +120,10 @@ mod tests {
         let wm = c.world_model.as_ref().unwrap();
         assert_eq!(wm.name, "vae-mdnrnn");
         assert_eq!(wm.config["features"], "z_h");
-        assert!(!c.run.imagination);
-        assert_eq!(c.run.world_model_every, 5);
-        assert_eq!(c.run.world_model_replay, 1.0);
-        assert_eq!(c.run.pretrain_episodes, 60);
+        assert!(!c.imagination.enabled);
+        assert_eq!(c.world_model_training.every, 5);
+        assert_eq!(c.world_model_training.replay, 1.0);
+        assert_eq!(c.pretrain.episodes, 60);
         assert_eq!(c.run.stall_steps, 25);
         assert_eq!(c.env.config["frame_skip"], 4);
         assert_eq!(c.env.config["max_steps"], 250);
@@ -142,12 +131,11 @@ mod tests {
         assert_eq!(c.policy.config["clip_vloss"], false);
         assert_eq!(c.policy.config["normalize_inputs"], true);
         // The frame budget: pretraining episodes plus decisions times the repeat.
-        let frames = c.run.pretrain_episodes as u64 * 1000 + c.run.total_steps * 4;
+        let frames = c.pretrain.episodes as u64 * 1000 + c.run.total_steps * 4;
         assert!(frames <= 2_000_000, "{frames}");
         // The same with the world model named on the command line.
         let named = load("carracing", "ppo-latent", &[], Some("vae-mdnrnn"));
-        assert_eq!(named.run, c.run);
-        assert_eq!(named.world_model, c.world_model);
+        assert_eq!(named, c);
     }
 
     #[test]
@@ -156,8 +144,8 @@ mod tests {
         let wm = c.world_model.as_ref().unwrap();
         assert_eq!(wm.name, "vae-mdnrnn");
         assert_eq!(wm.config["features"], "z_zhat");
-        assert!(c.run.imagination);
-        assert_eq!(c.run.world_model_every, 10);
+        assert!(c.imagination.enabled);
+        assert_eq!(c.world_model_training.every, 10);
         assert_eq!((c.run.num_envs, c.run.rollout_steps), (12, 500));
         assert_eq!(c.env.config["frame_size"], 64);
         assert!(c.env.config.get("frame_skip").is_none());
@@ -191,8 +179,8 @@ mod tests {
         assert_eq!(c.env.config["frame_size"], 96);
         let c = load("carracing", "ppo-latent", &[], Some("none"));
         assert!(c.world_model.is_none());
-        assert!(!c.run.imagination);
-        assert_eq!(c.run.pretrain_episodes, 0);
+        assert!(!c.imagination.enabled);
+        assert_eq!(c.pretrain.episodes, 0);
         let c = load("carracing", "ppo-pixels", &["run.presets=false"], None);
         assert_eq!(c.run.num_envs, 4);
         assert_eq!(c.env.config, serde_json::json!({}));
@@ -200,9 +188,9 @@ mod tests {
         assert_eq!(c.env.config["frame_stack"], 4);
         assert_eq!(c.env.config["frame_skip"], 4);
         let c = load("reach", "ppo-latent", &[], None);
-        assert!(c.world_model.is_none() && !c.run.imagination);
+        assert!(c.world_model.is_none() && !c.imagination.enabled);
         let c = load("gym:CarRacing-v3", "ppo-latent", &[], None);
         assert_eq!(c.world_model.as_ref().unwrap().name, "vae-mdnrnn");
-        assert!(c.run.imagination);
+        assert!(c.imagination.enabled);
     }
 }

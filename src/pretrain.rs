@@ -21,7 +21,7 @@ pub(crate) fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> R
     let source = serde_json::json!({
         "env": config.env.name,
         "env_config": config.env.config,
-        "episodes": run.pretrain_episodes,
+        "episodes": config.pretrain.episodes,
         "seed": run.seed,
     });
     let done = out.join("pretrain.json");
@@ -58,7 +58,7 @@ pub(crate) fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> R
             }
             eprintln!(
                 "pretraining: recording {} Brownian episodes into {}",
-                run.pretrain_episodes,
+                config.pretrain.episodes,
                 data.display()
             );
             crate::collect::collect(
@@ -68,8 +68,8 @@ pub(crate) fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> R
                     env_config: config.env.config.clone(),
                     policy: "brownian".into(),
                     policy_config: Json::Null,
-                    episodes: run.pretrain_episodes,
-                    num_envs: run.num_envs.min(run.pretrain_episodes),
+                    episodes: config.pretrain.episodes,
+                    num_envs: run.num_envs.min(config.pretrain.episodes),
                     threads: run.env_threads,
                     seed: run.seed ^ 0x7072_6574,
                     chunk_episodes: 8,
@@ -96,10 +96,10 @@ pub(crate) fn pretrain(registry: &Registry, config: &RunConfig, dir: &Path) -> R
             config: wm.config.clone(),
             out: out.clone(),
             seed: run.seed,
-            seq_len: run.world_model_seq_len,
-            batch: run.world_model_batch,
-            vae_epochs: run.pretrain_vae_epochs,
-            rnn_epochs: run.pretrain_rnn_epochs,
+            seq_len: config.world_model_training.seq_len,
+            batch: config.world_model_training.batch,
+            vae_epochs: config.pretrain.vae_epochs,
+            rnn_epochs: config.pretrain.rnn_epochs,
             patience: 3,
             // A pretraining interrupted earlier continues where it stopped.
             resume,

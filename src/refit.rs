@@ -1,6 +1,6 @@
 //! Phase 4 of a run: the world model refit on the last rollout's real data (windows that
 //! never cross an episode end), with windows of the pretraining episodes replayed beside them
-//! (`run.world_model_replay`).
+//! (`world_model_training.replay`).
 
 use crate::config::RunConfig;
 use crate::rollout::RealData;
@@ -10,25 +10,23 @@ use std::path::Path;
 use wm_core::dataset::{Episode, sequence_batch};
 use wm_core::{Error, Metrics, Result, Tensor, TensorView, WorldModel};
 
-/// The pretraining episodes that world-model updates replay (`run.world_model_replay > 0`):
-/// the run's own `pretrain/data`, or the `data` folder beside `run.world_model_checkpoint`.
+/// The pretraining episodes that world-model updates replay (`world_model_training.replay >
+/// 0`): the run's own `pretrain/data`, or the `data` folder beside `pretrain.checkpoint`.
 pub(crate) fn replay_episodes(config: &RunConfig, dir: &Path) -> Result<Vec<Episode>> {
-    let run = &config.run;
-    if run.world_model_replay == 0.0 || run.world_model_every == 0 || config.world_model.is_none() {
+    let wmt = &config.world_model_training;
+    if wmt.replay == 0.0 || wmt.every == 0 || config.world_model.is_none() {
         return Ok(Vec::new());
     }
     let own = dir.join("pretrain").join("data");
-    let data = match &run.world_model_checkpoint {
+    let data = match &config.pretrain.checkpoint {
         _ if own.join("complete.json").exists() => own,
         Some(ckpt) => Path::new(ckpt).parent().unwrap_or(Path::new(".")).join("data"),
         None => own,
     };
     let paths = wm_core::dataset::chunk_paths(&data).map_err(|e| {
         Error::config(
-            "run.world_model_replay",
-            format!(
-                "needs the pretraining episodes, and {e}; pretrain in this run (run.pretrain_episodes) or set it to 0"
-            ),
+            "world_model_training.replay",
+            format!("needs the pretraining episodes, and {e}; pretrain in this run (pretrain.episodes) or set it to 0"),
         )
     })?;
     let mut out = Vec::new();
@@ -37,7 +35,7 @@ pub(crate) fn replay_episodes(config: &RunConfig, dir: &Path) -> Result<Vec<Epis
     }
     if out.is_empty() {
         return Err(Error::config(
-            "run.world_model_replay",
+            "world_model_training.replay",
             format!("{} holds no episodes to replay; set it to 0", data.display()),
         ));
     }
@@ -84,11 +82,11 @@ pub(crate) fn update_world_model(
     d: &RealData,
     n: usize,
     replay: &[Episode],
-    run: &crate::config::RunSection,
+    training: &crate::config::WorldModelTrainingSection,
     rng: &mut ChaCha8Rng,
 ) -> Result<Metrics> {
     let eps = segments(d, n)?;
-    let l = run.world_model_seq_len;
+    let l = training.seq_len;
     let mut starts = Vec::new();
     for (e, ep) in eps.iter().enumerate() {
         if ep.len() >= l {
@@ -96,14 +94,14 @@ pub(crate) fn update_world_model(
             starts.extend((offset..=ep.len() - l).step_by(l).map(|s| (e, s)));
         }
     }
-    // Old windows beside the new ones (`run.world_model_replay`), drawn uniformly from the
+    // Old windows beside the new ones (`world_model_training.replay`), drawn uniformly from the
     // pretraining episodes long enough for a window.
     let fresh = starts.len();
     let long: Vec<usize> = (0..replay.len()).filter(|&e| replay[e].len() >= l).collect();
     let old = if long.is_empty() {
         0
     } else {
-        (fresh as f64 * run.world_model_replay).round() as usize
+        (fresh as f64 * training.replay).round() as usize
     };
     for _ in 0..old {
         let e = long[rng.random_range(0..long.len())];
@@ -114,7 +112,7 @@ pub(crate) fn update_world_model(
         starts.swap(i, rng.random_range(0..=i));
     }
     let mut sum = Metrics::new();
-    let batches: Vec<&[(usize, usize)]> = starts.chunks(run.world_model_batch).collect();
+    let batches: Vec<&[(usize, usize)]> = starts.chunks(training.batch).collect();
     for b in &batches {
         let m = wm.train(&sequence_batch(&eps, l, b)?)?;
         for (k, v) in m {

@@ -1,25 +1,25 @@
 //! The training driver behind `wmrun train`: the paper's loop for any env, world model and
 //! policy. Phases, each with a progress bar:
 //!
-//! 0. **Pretraining** (when `run.pretrain_episodes > 0`, a world model is configured and no
-//!    `run.world_model_checkpoint` is given): Brownian rollouts are recorded into
+//! 0. **Pretraining** (when `pretrain.episodes > 0`, a world model is configured and no
+//!    `pretrain.checkpoint` is given): Brownian rollouts are recorded into
 //!    `<run>/pretrain/data`, and the world model is trained on them as `wmrun train-wm` does
-//!    (VAE, then LSTM; `run.pretrain_vae_epochs`, `run.pretrain_rnn_epochs`, paper: one each).
+//!    (VAE, then LSTM; `pretrain.vae_epochs`, `pretrain.rnn_epochs`, paper: one each).
 //! 1. **Real rollouts**: `rollout_steps` steps from each of `num_envs` envs (`SAME_STEP`
 //!    autoreset, every episode seeded from the run seed). The policy sees the env observation,
 //!    or with a world model `features(encode(obs), state)`, the recurrent state carried
 //!    through each episode by `predict` and reset at episode start.
 //! 2. **PPO** (or whatever the policy does): `policy.learn(rollout)`; truncated episodes come
 //!    with the inputs of their final observation, for bootstrapping.
-//! 3. **Imagination** (`run.imagination`, needs a world model): `imagination_starts` rollouts
-//!    of `imagination_horizon` steps in the world model, started from real states of the last
+//! 3. **Imagination** (`imagination.enabled`, needs a world model): `imagination.starts`
+//!    rollouts of `imagination.horizon` steps in the world model, started from real states of the last
 //!    rollout (its latents and recurrent states), rewards and dones predicted, the next
 //!    latent sampled from the mixture; every rollout is truncated at the horizon so the
 //!    critic's value is added there; a rollout that terminates restarts from another real
 //!    state. The policy learns from them with a second `learn` call (metrics `imagined/...`).
-//! 4. **World-model update** every `world_model_every` iterations (paper: 10) on the last
-//!    rollout's real data: windows of `world_model_seq_len` steps that never cross an
-//!    episode end, in batches of `world_model_batch`.
+//! 4. **World-model update** every `world_model_training.every` iterations (paper: 10) on
+//!    the last rollout's real data: windows of `world_model_training.seq_len` steps that never
+//!    cross an episode end, in batches of `world_model_training.batch`.
 //! 5. A metrics line in `metrics.jsonl`, the same scalars in TensorBoard event files
 //!    (`<run>/tensorboard`), `curve.svg` and `curve.png` redrawn, and every
 //!    `checkpoint_every` iterations (and at the end) a checkpoint written atomically.
@@ -206,9 +206,9 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         let spec: EnvSpec = v.spec().clone();
         (Some(v), spec)
     };
-    if config.run.eval_record && config.run.eval_every > 0 && spec.render_size.is_none() {
+    if config.eval.record && config.eval.every > 0 && spec.render_size.is_none() {
         return Err(Error::config(
-            "run.eval_record",
+            "eval.record",
             format!(
                 "env `{}` does not render, so its evaluations cannot be recorded; set it to false",
                 spec.id
@@ -223,13 +223,13 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
     let setup_start = Instant::now();
     if saved.is_none() {
         if let Some(wm) = &mut agent.world_model {
-            let ckpt = match &config.run.world_model_checkpoint {
+            let ckpt = match &config.pretrain.checkpoint {
                 Some(p) => Some(PathBuf::from(p)),
-                None if config.run.pretrain_episodes > 0 => Some(pretrain(registry, &config, &dir)?),
+                None if config.pretrain.episodes > 0 => Some(pretrain(registry, &config, &dir)?),
                 None => None,
             };
             if let Some(p) = ckpt {
-                wm.load(&p).map_err(|e| e.in_section("run.world_model_checkpoint"))?;
+                wm.load(&p).map_err(|e| e.in_section("pretrain.checkpoint"))?;
             }
         }
         let mut to_save = config.clone();
@@ -237,6 +237,11 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         wm_core::write_atomic(&dir.join("config.toml"), to_save.to_toml()?.as_bytes())?;
     }
     let run = config.run.clone();
+    let (wmt, imagination, eval) = (
+        config.world_model_training.clone(),
+        config.imagination.clone(),
+        config.eval.clone(),
+    );
     let replay = replay_episodes(&config, &dir)?;
     // Env frames (physics steps): decisions times the env's action repeat, with the world
     // model's pretraining episodes counted too.
@@ -358,9 +363,9 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
     for iteration in first_iteration..=iterations {
         let iter_start = Instant::now();
         let train_wm = agent.world_model.is_some()
-            && run.world_model_every > 0
-            && (iteration as usize).is_multiple_of(run.world_model_every)
-            && (run.world_model_until == 0 || env_steps < run.world_model_until);
+            && wmt.every > 0
+            && (iteration as usize).is_multiple_of(wmt.every)
+            && (wmt.until == 0 || env_steps < wmt.until);
         // ---- 1. real rollout: here, or from the rollout workers -------------------------------
         let mut worker_metrics = Metrics::new();
         let Rollout {
@@ -375,13 +380,13 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
                 &mut state,
                 Some(&mut log),
                 t_len,
-                train_wm || run.imagination,
+                train_wm || imagination.enabled,
                 &mut rng,
                 &bar,
             )?,
             (None, Some(remote)) => {
                 let seed = rng.random();
-                let (r, m) = remote.rollout(&agent, iteration, seed, train_wm, run.imagination, &bar)?;
+                let (r, m) = remote.rollout(&agent, iteration, seed, train_wm, imagination.enabled, &bar)?;
                 worker_metrics = m;
                 r
             }
@@ -402,8 +407,8 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
 
         // ---- 3. imagination -------------------------------------------------------------------
         let mut imagined_metrics = Metrics::new();
-        if run.imagination && !real.latents.is_empty() {
-            let imagined = imagine(&mut agent, &real, got, &run, &mut rng)?;
+        if imagination.enabled && !real.latents.is_empty() {
+            let imagined = imagine(&mut agent, &real, got, &imagination, &mut rng)?;
             let r = imagined.get(rollout::REWARDS)?.as_f32().unwrap_or(&[]);
             let mean_r = r.iter().map(|&x| x as f64).sum::<f64>() / r.len().max(1) as f64;
             imagined_metrics = agent.policy.learn(&imagined)?;
@@ -415,7 +420,7 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         let wm_start = Instant::now();
         let mut wm_metrics = Metrics::new();
         if train_wm && let Some(wm) = &mut agent.world_model {
-            wm_metrics = update_world_model(wm.as_mut(), &real, got, &replay, &run, &mut rng)?;
+            wm_metrics = update_world_model(wm.as_mut(), &real, got, &replay, &wmt, &mut rng)?;
             if let Some(remote) = &mut remote {
                 remote.world_model_changed();
             }
@@ -426,12 +431,11 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         // ---- 5. evaluation on held-out tracks (its time is not training time) ------------------
         let mut eval_metrics = Metrics::new();
         let mut eval_gif = None;
-        let eval_now =
-            run.eval_every > 0 && ((iteration as usize).is_multiple_of(run.eval_every) || iteration == iterations);
+        let eval_now = eval.every > 0 && ((iteration as usize).is_multiple_of(eval.every) || iteration == iterations);
         if eval_now {
             let eval_start = Instant::now();
-            let record = run
-                .eval_record
+            let record = eval
+                .record
                 .then(|| dir.join("eval").join(format!("iter-{iteration:08}.gif")));
             if let Some(gif) = &record {
                 let parent = gif.parent().expect("a file in eval/");
@@ -440,13 +444,13 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             }
             eval_gif.clone_from(&record);
             let opts = crate::eval::EvalOptions {
-                episodes: run.eval_episodes,
-                seed: run.eval_seed,
+                episodes: eval.episodes,
+                seed: eval.seed,
                 progress: false,
                 record,
                 ..Default::default()
             };
-            bar.set_message(format!("evaluating on {} tracks", run.eval_episodes));
+            bar.set_message(format!("evaluating on {} tracks", eval.episodes));
             let (returns, _) = crate::eval::play(registry, &config, &mut agent, &opts)?;
             let threshold = spec.metadata.get("reward_threshold").and_then(|t| t.as_f64());
             let st = crate::eval::ReturnStats::of(&returns, threshold);

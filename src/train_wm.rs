@@ -256,8 +256,8 @@ pub fn train_wm(registry: &Registry, opts: &TrainWmOptions) -> Result<TrainWmSum
             if train_metrics.is_empty() {
                 return Err(Error::Io(format!(
                     "no training episode has {t} steps (the sequence length: `--seq-len`, or \
-                     `run.world_model_seq_len` in `wmrun train`); lower it, or collect longer \
-                     episodes (`run.pretrain_episodes` are cut short when the env ends them)"
+                     `world_model_training.seq_len` in `wmrun train`); lower it, or collect longer \
+                     episodes (`pretrain.episodes` are cut short when the env ends them)"
                 )));
             }
             let mut hrng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x6865_6c64);

@@ -86,11 +86,11 @@ fn train_then_eval_writes_a_complete_run_directory() {
         "--set",
         "env.discrete=true",
         "--set",
-        "run.eval_every=8",
+        "eval.every=8",
         "--set",
-        "run.eval_episodes=2",
+        "eval.episodes=2",
         "--set",
-        "run.eval_record=true",
+        "eval.record=true",
     ]);
     assert!(out.contains("16 iterations, 2048 env steps"), "{out}");
     let run = dir.path().join("t");
@@ -870,9 +870,9 @@ fn config_names_the_preset_file() {
     assert!(off.lines().next().unwrap().contains("no preset"), "{off}");
 }
 
-/// The world-model update keys: `run.world_model_replay` mixes windows of the pretraining
+/// The world-model update keys: `world_model_training.replay` mixes windows of the pretraining
 /// episodes into each update (as many as the rollout gives, at 1.0), and
-/// `run.world_model_until` stops the updates once the run has taken that many env steps.
+/// `world_model_training.until` stops the updates once the run has taken that many env steps.
 /// Without pretraining episodes to replay, the run refuses to start and names the key.
 #[test]
 fn world_model_updates_replay_pretraining_and_stop_when_told() {
@@ -895,7 +895,7 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
             "run.total_steps=768".into(),
             "run.num_envs=2".into(),
             "run.rollout_steps=128".into(),
-            "run.world_model_every=1".into(),
+            "world_model_training.every=1".into(),
             "run.progress=false".into(),
             format!("run.out_dir={:?}", out.to_str().unwrap()),
             format!("run.name={name:?}"),
@@ -908,9 +908,9 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
     let o = train(
         "replay",
         &[
-            "run.pretrain_episodes=2",
-            "run.world_model_replay=1.0",
-            "run.world_model_until=512",
+            "pretrain.episodes=2",
+            "world_model_training.replay=1.0",
+            "world_model_training.until=512",
         ],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -924,11 +924,11 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
     // Iteration 3 starts at 512 env steps: no update.
     assert!(m[2].get("world_model/sequences").is_none(), "{}", m[2]);
 
-    let o = train("none", &["run.world_model_replay=1.0"]);
+    let o = train("none", &["world_model_training.replay=1.0"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(
-        err.contains("run.world_model_replay") && err.contains("pretrain"),
+        err.contains("world_model_training.replay") && err.contains("pretrain"),
         "{err}"
     );
 }

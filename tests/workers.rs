@@ -369,9 +369,9 @@ fn the_world_model_loop_runs_over_workers() {
         "env.pixel_size=64".into(),
         "run.total_steps=1024".into(),
         "run.progress=false".into(),
-        "run.pretrain_episodes=2".into(),
-        "run.world_model_every=1".into(),
-        "run.imagination=true".into(),
+        "pretrain.episodes=2".into(),
+        "world_model_training.every=1".into(),
+        "imagination.enabled=true".into(),
         format!("run.out_dir={:?}", out.to_str().unwrap()),
         "run.name=\"wm\"".into(),
     ] {

@@ -50,7 +50,7 @@ def train_and_export(tmp_path, train_args, steps):
         "--set", f'run.out_dir="{tmp_path}"',
         "--set", 'run.name="r"',
         "--set", "run.progress=false",
-        "--set", "run.eval_every=0",
+        "--set", "eval.every=0",
     )
     out = tmp_path / "exported"
     run("export", str(tmp_path / "r"), str(out), "--trace-steps", str(steps))
@@ -86,8 +86,8 @@ def test_world_model_agent_chooses_the_rust_actions(tmp_path):
         tmp_path,
         [
             "--env", "carracing", "--policy", "ppo-latent",
-            "--set", "run.pretrain_episodes=2", "--set", "run.pretrain_vae_epochs=1",
-            "--set", "run.pretrain_rnn_epochs=1", "--set", "run.total_steps=512",
+            "--set", "pretrain.episodes=2", "--set", "pretrain.vae_epochs=1",
+            "--set", "pretrain.rnn_epochs=1", "--set", "run.total_steps=512",
             "--set", "run.num_envs=2", "--set", "run.rollout_steps=128", "--set", "env.max_steps=60",
         ],
         steps=150,
