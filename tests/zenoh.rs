@@ -16,8 +16,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use wm_core::EnvExt;
 use wm_env_zenoh::auth::{Handshake, SessionKey};
+use wm_env_zenoh::protocol::SIM_LABEL;
 use wm_env_zenoh::protocol::{self, Body, ErrorCode, Limits};
-use wm_env_zenoh::server::SIM_LABEL;
 use wm_env_zenoh::zenoh::Wait;
 use wm_env_zenoh::{Agent, NetConfig, RemoteEnv, StreamClient, ZenohEnvConfig};
 

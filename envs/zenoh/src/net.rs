@@ -21,8 +21,9 @@
 //! simulator comes back).
 
 use crate::auth::{Handshake, Hello, Secret, SessionKey};
-use crate::protocol::{Body, DecodeError, ErrorCode, Kind, Limits, Message, Reason, Rejections, decode, encode_sealed};
-use crate::server::SIM_LABEL;
+use crate::protocol::{
+    Body, DecodeError, ErrorCode, Kind, Limits, Message, Reason, Rejections, SIM_LABEL, decode, encode_sealed,
+};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::PathBuf;

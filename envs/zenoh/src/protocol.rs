@@ -33,6 +33,8 @@ pub const MAGIC: [u8; 4] = *b"WMZN";
 pub const VERSION: u16 = 2;
 /// The bit of the `kind` field that marks a sealed message.
 pub const SEALED: u16 = 0x8000;
+/// The handshake label of the simulator protocol (domain separation from the learner's).
+pub const SIM_LABEL: &str = "wmrun-sim-2";
 /// Size of the fixed header in bytes.
 pub const HEADER_LEN: usize = 24;
 /// Most dimensions a tensor may have.

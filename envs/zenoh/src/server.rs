@@ -27,8 +27,8 @@ use crate::net::{
     stream_obs_key,
 };
 use crate::protocol::{
-    Body, ErrorCode, HEADER_LEN, Kind, Limits, Message, Mode, Reason, Rejections, SimInfo, VERSION, WireTensor, decode,
-    encode, encode_sealed,
+    Body, ErrorCode, HEADER_LEN, Kind, Limits, Message, Mode, Reason, Rejections, SIM_LABEL, SimInfo, VERSION,
+    WireTensor, decode, encode, encode_sealed,
 };
 use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -90,9 +90,6 @@ struct Owner {
     /// The request numbers taken so far.
     window: ReplayWindow,
 }
-
-/// The handshake label of the simulator protocol (domain separation from the learner's).
-pub const SIM_LABEL: &str = "wmrun-sim-2";
 
 struct State {
     name: String,

@@ -455,7 +455,7 @@ fn rogue(name: &str, port: u16, spec: wm_core::EnvSpec, reset: Body<'static>) ->
             let (seq, agent) = (m.header.seq, m.header.agent);
             let hs = wm_env_zenoh::auth::Handshake {
                 secret: None,
-                label: wm_env_zenoh::server::SIM_LABEL,
+                label: wm_env_zenoh::protocol::SIM_LABEL,
                 context: &name2,
                 id: agent,
             };

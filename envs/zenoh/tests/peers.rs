@@ -116,7 +116,7 @@ fn another_peer_cannot_drive_close_or_replay_in_the_owners_name() {
     // A key of the attacker's own making does not pass either.
     let hs = Handshake {
         secret: None,
-        label: wm_env_zenoh::server::SIM_LABEL,
+        label: wm_env_zenoh::protocol::SIM_LABEL,
         context: "owned",
         id,
     };

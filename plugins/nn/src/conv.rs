@@ -10,7 +10,9 @@
 //! GEMM.
 
 use crate::Act;
+use crate::act::{act_in_place, activate};
 use crate::gemm::{M, gemm};
+use crate::geom::Geom;
 use crate::par::{parts, ranges, run_all, run_pull, split_by_ranges, with_scratch, zeros};
 use crate::simd::dispatch;
 use std::mem::MaybeUninit;
@@ -18,36 +20,6 @@ use std::sync::Mutex;
 
 /// Columns per GEMM: samples are batched until a block has at least this many.
 const TARGET_COLS: usize = 512;
-
-/// Geometry of a convolution of a `[c, h, w]` image to an `[oh, ow]` grid.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) struct Geom {
-    pub c: usize,
-    pub h: usize,
-    pub w: usize,
-    pub oh: usize,
-    pub ow: usize,
-    pub k: usize,
-    pub s: usize,
-    pub p: usize,
-}
-
-impl Geom {
-    /// im2col rows: `c * k * k`.
-    pub fn rows(&self) -> usize {
-        self.c * self.k * self.k
-    }
-
-    /// im2col columns per sample: `oh * ow`.
-    pub fn cols(&self) -> usize {
-        self.oh * self.ow
-    }
-
-    /// Values in one big image.
-    pub fn img(&self) -> usize {
-        self.c * self.h * self.w
-    }
-}
 
 /// The outputs `o < len` whose input `o * s + kk - p` lies in `0..n`, as a range.
 fn valid(len: usize, n: usize, kk: usize, s: usize, p: usize) -> (usize, usize) {
@@ -361,59 +333,6 @@ dispatch! {
             }
         }
     }
-}
-
-/// Applies `act` to `v` in place (inlined into the `dispatch!`ed callers).
-#[inline(always)]
-fn act_in_place(act: Act, v: &mut [f32]) {
-    match act {
-        Act::Identity => {}
-        // `if` rather than `max`, which would turn NaN into 0.
-        Act::Relu => v.iter_mut().for_each(|x| *x = if *x < 0.0 { 0.0 } else { *x }),
-        Act::Sigmoid => v.iter_mut().for_each(|x| *x = crate::simd::sigmoid(*x)),
-    }
-}
-
-dispatch! {
-    /// Applies `act` to `v` in place.
-    pub(crate) fn activate(act: Act, v: &mut [f32]) {
-        act_in_place(act, v)
-    }
-}
-
-dispatch! {
-    /// `dz = dy * act'` given the activation's output `y`.
-    fn act_grad(act: Act, y: &[f32], dy: &[f32], dz: &mut [f32]) {
-        let it = dz.iter_mut().zip(y.iter().zip(dy));
-        match act {
-            Act::Identity => it.for_each(|(d, (_, &g))| *d = g),
-            Act::Relu => it.for_each(|(d, (&y, &g))| *d = if y > 0.0 { g } else { 0.0 }),
-            Act::Sigmoid => it.for_each(|(d, (&y, &g))| *d = g * y * (1.0 - y)),
-        }
-    }
-}
-
-/// The gradient before an activation: `dy * act'(x)` computed from the activation's output
-/// `y` (ReLU: `dy` where `y > 0`; sigmoid: `dy * y * (1 - y)`), in parallel parts.
-pub(crate) fn act_backward(act: Act, y: &[f32], dy: &[f32]) -> Vec<f32> {
-    assert_eq!(y.len(), dy.len(), "activation output and gradient differ in size");
-    let n = dy.len();
-    let mut dz = zeros(n);
-    const CHUNK: usize = 1 << 14;
-    let chunks = n.div_ceil(CHUNK);
-    let mut rest: &mut [f32] = &mut dz;
-    let mut items = Vec::new();
-    for r in ranges(chunks, parts(4 * n, chunks)) {
-        let (at, end) = (r.start * CHUNK, (r.end * CHUNK).min(n));
-        let (head, tail) = rest.split_at_mut(end - at);
-        items.push((at, head));
-        rest = tail;
-    }
-    run_all(items, |(at, dzs)| {
-        let len = dzs.len();
-        act_grad(act, &y[at..at + len], &dy[at..at + len], dzs);
-    });
-    dz
 }
 
 /// Copies `nb` samples of `[c, n]` (consecutive in `src`) into a `[c, nb * n]` block.

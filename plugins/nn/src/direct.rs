@@ -16,7 +16,8 @@
 //! on any number of threads.
 
 use crate::Act;
-use crate::conv::{Geom, activate};
+use crate::act::activate;
+use crate::geom::Geom;
 use crate::par::{parts, ranges, run_all, with_scratch};
 use std::mem::MaybeUninit;
 use std::ops::Range;

@@ -34,11 +34,13 @@
 //! which thread runs which part does not (the same inputs and thread count give the same bits).
 //! Scratch buffers are kept per thread and reused: the kernels allocate only their outputs.
 
+mod act;
 mod adam;
 mod conv;
 mod direct;
 pub mod export;
 mod gemm;
+mod geom;
 mod linear;
 mod lstm;
 mod mdn;

@@ -1,7 +1,9 @@
 //! The candle custom ops around the kernels of [`crate::conv`].
 
 use crate::Act;
-use crate::conv::{Geom, Need, act_backward, conv_t_bwd, conv_t_fwd, conv2d_bwd, conv2d_fwd};
+use crate::act::act_backward;
+use crate::conv::{Need, conv_t_bwd, conv_t_fwd, conv2d_bwd, conv2d_fwd};
+use crate::geom::Geom;
 use crate::simd::dispatch;
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor, bail};
