@@ -283,7 +283,7 @@ fn main() -> ExitCode {
     // SAFETY: the first thing main does, before any thread starts.
     #[cfg(feature = "zenoh")]
     unsafe {
-        wm_env_zenoh::net::use_runtime_default()
+        wm_zenoh::session::use_runtime_default()
     };
     // SAFETY: as above.
     unsafe { wm_nn::use_candle_threads_default() };

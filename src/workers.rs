@@ -95,7 +95,7 @@ fn check_learner_code(env: &crate::config::PluginSection, trusted: bool) -> Resu
 /// The learner's link to its workers (see the module docs).
 pub(crate) struct Remote {
     #[cfg(feature = "zenoh")]
-    learner: wm_env_zenoh::learn::Learner,
+    learner: wm_workers::Learner,
     #[cfg(feature = "zenoh")]
     dir: PathBuf,
     #[cfg(feature = "zenoh")]
@@ -127,7 +127,7 @@ impl Remote {
             connect: (!w.connect.is_empty()).then(|| w.connect.clone()),
             secret_file: w.secret_file.as_ref().map(PathBuf::from),
         };
-        let learner = wm_env_zenoh::learn::Learner::start(&net, &w.name, w.count, config, seed_base)
+        let learner = wm_workers::Learner::start(&net, &w.name, w.count, config, seed_base)
             .map_err(|e| e.in_section("run.workers"))?;
         let on = if learner.endpoints().is_empty() {
             "the endpoints of its zenoh config".to_string()
@@ -169,7 +169,7 @@ impl Remote {
     ) -> Result<(Rollout, Metrics)> {
         use std::time::{Duration, Instant};
         use wm_core::Error;
-        use wm_env_zenoh::learn::Weights;
+        use wm_workers::Weights;
         let io = |what: &str, p: &std::path::Path, e: std::io::Error| {
             Error::Io(format!("cannot {what} {}: {e}", p.display()))
         };
@@ -347,7 +347,7 @@ pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
     use std::time::Duration;
     use wm_core::{Error, VecEnv};
     use wm_env_zenoh::NetConfig;
-    use wm_env_zenoh::learn::{Next, WorkerLink};
+    use wm_workers::{Next, WorkerLink};
 
     if !(a.timeout.is_finite() && a.timeout > 0.0) {
         return Err(Error::config("--timeout", "must be a positive number of seconds"));
@@ -356,7 +356,7 @@ pub fn worker(registry: &Registry, a: WorkerArgs) -> Result<ExitCode> {
         zenoh_config: a.zenoh_config.clone(),
         listen: None,
         connect: Some(if a.connect.is_empty() && a.zenoh_config.is_none() {
-            vec![wm_env_zenoh::learn::DEFAULT_ENDPOINT.to_string()]
+            vec![wm_workers::DEFAULT_ENDPOINT.to_string()]
         } else {
             a.connect.clone()
         }),

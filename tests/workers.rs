@@ -399,7 +399,7 @@ fn the_world_model_loop_runs_over_workers() {
 #[test]
 fn a_misshapen_rollout_is_left_out_not_merged() {
     use wm_env_zenoh::NetConfig;
-    use wm_env_zenoh::learn::{Next, WorkerLink};
+    use wm_workers::{Next, WorkerLink};
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path();
     let port = 17453;

@@ -15,11 +15,11 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use wm_core::EnvExt;
-use wm_env_zenoh::auth::{Handshake, SessionKey};
 use wm_env_zenoh::protocol::SIM_LABEL;
 use wm_env_zenoh::protocol::{self, Body, ErrorCode, Limits};
 use wm_env_zenoh::zenoh::Wait;
 use wm_env_zenoh::{Agent, NetConfig, RemoteEnv, StreamClient, ZenohEnvConfig};
+use wm_zenoh::auth::{Handshake, SessionKey};
 
 fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")

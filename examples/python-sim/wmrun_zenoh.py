@@ -5,7 +5,7 @@ body laid out as in LAYOUTS. Little-endian throughout. A str is u32 length + UTF
 str holding a JSON object; a tensor is dtype u8 (0 u8, 1 f32, 2 i64), ndim u8, ndim x u32,
 then the raw elements; bytes16 is 16 raw bytes (handshake nonces and proofs).
 
-Sessions (docs/PROTOCOL.md, "Sessions"; envs/zenoh/src/auth.rs is the Rust reference). Open
+Sessions (docs/PROTOCOL.md, "Sessions"; envs/zenoh/transport/src/auth.rs is the Rust reference). Open
 carries the agent's hello (nonce, proof) and Opened the simulator's accept; both sides then
 hold a session key that never travels. Every later message of the session is sealed: the
 kind's top bit (SEALED) set and a 16-byte tag after the body. mac(key, parts) is HMAC-SHA-256

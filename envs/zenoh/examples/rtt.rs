@@ -39,7 +39,7 @@ fn session(listen: bool, lowlatency: bool) -> zenoh::Session {
 fn main() {
     // The runtime wmrun uses (the server child inherits it), unless ZENOH_RUNTIME is set.
     // SAFETY: the first thing main does, before any thread starts.
-    unsafe { wm_env_zenoh::net::use_runtime_default() };
+    unsafe { wm_zenoh::session::use_runtime_default() };
     let args: Vec<String> = std::env::args().collect();
     let has = |s: &str| args.iter().any(|a| a == s);
     let low = has("lowlatency");

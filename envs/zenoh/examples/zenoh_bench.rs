@@ -184,9 +184,9 @@ fn remote(ports: &[u16], pattern: &str, topics: bool, spin_us: u64) -> Box<dyn E
 
 /// What sessions add to each lockstep step in CPU time: sealing a step request and its
 /// 96x96x3 reply on one side and checking both tags on the other (HMAC-SHA-256,
-/// `wm_env_zenoh::auth`), measured in-process.
+/// `wm_zenoh::auth`), measured in-process.
 fn seal_cost() {
-    let h = wm_env_zenoh::auth::Handshake {
+    let h = wm_zenoh::auth::Handshake {
         secret: None,
         label: "bench",
         context: "echo",
@@ -211,7 +211,7 @@ fn seal_cost() {
 fn main() {
     // The runtime the `wmrun` binary uses (its child processes inherit it).
     // SAFETY: the first thing main does, before any thread starts.
-    unsafe { wm_env_zenoh::net::use_runtime_default() };
+    unsafe { wm_zenoh::session::use_runtime_default() };
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some("serve") {
         let env = arg(&args, "--env").unwrap();

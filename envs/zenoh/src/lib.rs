@@ -7,28 +7,31 @@
 //! - [`Server`]: any `Box<dyn Env>` as a simulator (`wmrun serve --env ENV --name SIM`), in
 //!   lockstep or streaming mode.
 //! - [`StreamClient`]: the agent side of streaming mode.
-//! - [`protocol`]: the versioned wire format (`docs/PROTOCOL.md`), which a Python peer
-//!   implements with eclipse-zenoh and numpy (`examples/python-sim/`).
+//! - [`protocol`]: the versioned wire format of simulators (`docs/PROTOCOL.md`), which a
+//!   Python peer implements with eclipse-zenoh and numpy (`examples/python-sim/`).
+//!
+//! Sessions, peer authentication and the wire primitives are `wm-zenoh`'s, shared with the
+//! learner and rollout workers of distributed training (`wm-workers`).
 //!
 //! Defaults need no router and no multicast: peers on loopback, simulators listening on
 //! `tcp/127.0.0.1:7447` (or the port they are given), agents connecting to the endpoints in
 //! `connect`. A zenoh JSON5 file (`zenoh_config`, `--zenoh-config`) sets anything else.
 
 #![warn(missing_docs)]
+#![forbid(unsafe_code)]
 
-pub mod auth;
-pub mod learn;
 pub mod net;
 pub mod protocol;
 pub mod remote;
 pub mod server;
 pub mod stream;
 
-pub use net::{Agent, NetConfig};
+pub use net::Agent;
 pub use protocol::{Mode, SimInfo};
 pub use remote::{RemoteEnv, ZenohEnvConfig};
 pub use server::{ServeOptions, Server};
 pub use stream::{StreamClient, StreamObs};
+pub use wm_zenoh::NetConfig;
 /// The zenoh crate this one is built on (for raw sessions next to the wmrun ones).
 pub use zenoh;
 

@@ -9,13 +9,14 @@
 //! with the same spaces, and carries on; a restarted simulator is used again. Replies that
 //! cannot be decoded are rejected, logged and counted ([`RemoteEnv::rejections`]).
 
-use crate::net::{Agent, NetConfig, RequestError, check_sim_name, is_pattern, log, pattern_chunk};
+use crate::net::{Agent, RequestError, check_sim_name, is_pattern, pattern_chunk};
 use crate::protocol::{Body, ErrorCode, Kind, Limits, Mode, SimInfo, VERSION, WireTensor};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use wm_core::{Env, EnvSpec, Error, Info, Result, Tensor, TensorView, TensorViewMut, Transition};
+use wm_zenoh::session::{NetConfig, log};
 
 /// Configuration of a `zenoh:` env (TOML section `[env]` with `name = "zenoh:<sim>"`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -120,7 +121,7 @@ impl ZenohEnvConfig {
             self.connect = Some(vec![crate::net::DEFAULT_ENDPOINT.to_string()]);
         }
         if let Some(p) = &self.zenoh_secret_file {
-            crate::auth::Secret::from_file(p)?;
+            wm_zenoh::auth::Secret::from_file(p)?;
         }
         Ok(self)
     }
@@ -366,7 +367,7 @@ impl RemoteEnv {
             return Err(OpenError::Fatal(Error::other(format!(
                 "simulator `{sim}` requires the deployment's shared secret: give this agent the same secret as the \
                  simulator (env.zenoh_secret_file = \"PATH\", or the {} variable)",
-                crate::auth::SECRET_ENV
+                wm_zenoh::auth::SECRET_ENV
             ))));
         }
         if let Some(why) = like.and_then(|s| compatible(s, &info.spec)) {

@@ -7,7 +7,7 @@
 //! the simulator: `open` by another agent is refused with a "busy" error until the owner closes,
 //! or its liveliness token `wmrun/<sim>/agent/<id>` disappears (its process ended), or it sent
 //! nothing for [`ServeOptions::takeover_after`] without ever showing a token. `open` is a
-//! handshake ([`crate::auth`]) that gives the owner a session key; every later request must be
+//! handshake ([`wm_zenoh::auth`]) that gives the owner a session key; every later request must be
 //! sealed with it (and carry a request number not seen before), and every reply to it is
 //! sealed, so another peer cannot act as the owner even with its agent id. With a shared
 //! secret ([`NetConfig::secret_file`] or `WMRUN_ZENOH_SECRET`) only agents that hold it can
@@ -21,11 +21,7 @@
 //! Requests that do not decode are answered with an error, logged and counted
 //! ([`Server::rejections`]); the env is always called through an [`EnvGuard`].
 
-use crate::auth::{Handshake, ReplayWindow, Secret, SessionKey};
-use crate::net::{
-    NAMESPACE, NetConfig, agent_of_key, alive_key, answer_key, call_key, key, log, query_parts, stream_action_key,
-    stream_obs_key,
-};
+use crate::net::{agent_of_key, alive_key, answer_key, call_key, key, stream_action_key, stream_obs_key};
 use crate::protocol::{
     Body, ErrorCode, HEADER_LEN, Kind, Limits, Message, Mode, Reason, Rejections, SIM_LABEL, SimInfo, VERSION,
     WireTensor, decode, encode, encode_sealed,
@@ -36,6 +32,8 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use wm_core::{Env, EnvGuard, EnvSpec, Error, Info, Result, Tensor};
+use wm_zenoh::auth::{Handshake, ReplayWindow, Secret, SessionKey};
+use wm_zenoh::session::{NAMESPACE, NetConfig, log, query_parts};
 use zenoh::Wait;
 use zenoh::query::Query;
 use zenoh::sample::{Sample, SampleKind};
@@ -211,7 +209,7 @@ impl State {
                 ));
                 return err(
                     ErrorCode::Unauthenticated,
-                    crate::auth::refusal(
+                    wm_zenoh::auth::refusal(
                         self.secret.as_ref(),
                         &format!("simulator `{}`", self.name),
                         "agent",
@@ -379,7 +377,8 @@ fn busy_message(o: &Owner) -> String {
 impl Server {
     /// Serves `env` under `opts.name` and returns once the simulator is reachable.
     pub fn start(env: Box<dyn Env>, opts: ServeOptions) -> Result<Server> {
-        crate::net::check_sim_name(&opts.name).map_err(|e| Error::config("name", e.to_string()))?;
+        wm_zenoh::session::check_name(&opts.name, "simulator name")
+            .map_err(|e| Error::config("name", e.to_string()))?;
         if opts.mode == Mode::Streaming && !(opts.rate_hz.is_finite() && opts.rate_hz > 0.0) {
             return Err(Error::config(
                 "rate",

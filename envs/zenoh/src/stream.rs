@@ -1,12 +1,13 @@
 //! [`StreamClient`]: the agent side of streaming mode, for real-time simulators that publish
 //! observations at their own rate and apply the latest action they received.
 
-use crate::net::{Agent, log, stream_action_key, stream_obs_key};
+use crate::net::{Agent, stream_action_key, stream_obs_key};
 use crate::protocol::{Body, Limits, Message, Mode, Reason, SimInfo, WireTensor, decode, encode};
 use crate::remote::fetch_spec;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use wm_core::{EnvSpec, Error, Info, Result, Tensor, TensorView};
+use wm_zenoh::session::log;
 use zenoh::Wait;
 use zenoh::handlers::{RingChannel, RingChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};

@@ -453,7 +453,7 @@ fn rogue(name: &str, port: u16, spec: wm_core::EnvSpec, reset: Body<'static>) ->
             let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
             let m = protocol::decode(&bytes, Limits::default()).unwrap();
             let (seq, agent) = (m.header.seq, m.header.agent);
-            let hs = wm_env_zenoh::auth::Handshake {
+            let hs = wm_zenoh::auth::Handshake {
                 secret: None,
                 label: wm_env_zenoh::protocol::SIM_LABEL,
                 context: &name2,

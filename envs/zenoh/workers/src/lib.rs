@@ -1,5 +1,8 @@
-//! Rollout workers and their learner over zenoh: the transport behind `run.workers` and
-//! `wmrun worker` (docs/PROTOCOL.md, "Rollout workers").
+//! # wm-workers: distributed training over zenoh
+//!
+//! Rollout workers and their learner: the transport behind `run.workers` and `wmrun worker`
+//! (docs/PROTOCOL.md, "Rollout workers"). Sessions, authentication and the wire primitives
+//! are `wm-zenoh`'s, shared with the simulator protocol of `wm-env-zenoh`.
 //!
 //! A learner named `<name>` declares one queryable, `wmrun/learn/<name>/*`, and a liveliness
 //! token `wmrun/learn/<name>/alive`. Workers ask it three things, each a query whose payload
@@ -17,7 +20,7 @@
 //! learner frees the worker's index for another.
 //!
 //! **Sessions.** `Join` carries the worker's handshake hello and `Welcome` the learner's
-//! accept ([`crate::auth`]); everything after is sealed with the session's key, the worker's
+//! accept ([`wm_zenoh::auth`]); everything after is sealed with the session's key, the worker's
 //! requests numbered (the header's `seq`, each number taken once), each reply carrying its
 //! request's number. A worker takes only sealed replies of the learner it joined; the learner
 //! takes requests for an index only from the session that joined it. With a shared secret
@@ -27,14 +30,17 @@
 //! so any plugin works; the world model's files travel only when the worker does not have
 //! that world-model version yet.
 
-use crate::auth::{Accept, Handshake, Hello, ReplayWindow, Secret, SessionKey, TAG_LEN};
-use crate::net::{NAMESPACE, NetConfig, log, query_parts};
-use crate::protocol::{DecodeError, Limits, Reader, Reason, Rejections, SEALED, WireTensor, put_str, put_tensor};
+#![warn(missing_docs)]
+#![forbid(unsafe_code)]
+
 use std::collections::VecDeque;
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use wm_core::{Error, Result, TensorDict};
+use wm_zenoh::auth::{Accept, Handshake, Hello, ReplayWindow, Secret, SessionKey, TAG_LEN};
+use wm_zenoh::session::{NAMESPACE, NetConfig, check_name, log, query_parts, random_id};
+use wm_zenoh::wire::{DecodeError, Limits, Reader, Reason, Rejections, SEALED, WireTensor, put_str, put_tensor};
 use zenoh::Wait;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::sample::SampleKind;
@@ -293,9 +299,11 @@ pub fn decode_framed(buf: &[u8]) -> std::result::Result<Framed, DecodeError> {
     }
     let version = r.u16("the version")?;
     if version != VERSION {
-        return Err(DecodeError::Malformed(format!(
-            "learner message version {version}; this wmrun speaks version {VERSION} (run the same wmrun release on the learner and the workers)"
-        )));
+        return Err(DecodeError::Version {
+            got: version,
+            want: VERSION,
+            protocol: "the wmrun learner protocol",
+        });
     }
     let code = r.u16("the kind")?;
     let sealed = code & SEALED != 0;
@@ -574,7 +582,7 @@ impl Shared {
                  secret [{n} rejected so far]"
             ));
             return encode(&Msg::Refused {
-                message: crate::auth::refusal(
+                message: wm_zenoh::auth::refusal(
                     self.secret.as_ref(),
                     &format!("learner `{}`", self.name),
                     "worker",
@@ -646,7 +654,7 @@ impl Learner {
     /// episode seed base. Without a zenoh config or `listen` endpoints it listens on
     /// [`DEFAULT_ENDPOINT`].
     pub fn start(net: &NetConfig, name: &str, workers: usize, config: String, seed_base: u64) -> Result<Learner> {
-        crate::net::check_sim_name(name).map_err(|e| Error::config("run.learner_name", e.to_string()))?;
+        check_name(name, "learner name").map_err(|e| Error::config("run.learner_name", e.to_string()))?;
         if workers == 0 {
             return Err(Error::config("run.workers", "a learner needs at least one worker"));
         }
@@ -1029,7 +1037,7 @@ impl WorkerLink {
     /// joins under a new worker id (and liveliness token): the learner never gives an index
     /// to an id that holds one.
     pub fn join(net: &NetConfig, name: &str, worker_name: &str, timeout: Duration) -> Result<(WorkerLink, Welcome)> {
-        crate::net::check_sim_name(name).map_err(|e| Error::config("--learner", e.to_string()))?;
+        check_name(name, "learner name").map_err(|e| Error::config("--learner", e.to_string()))?;
         let secret = net.secret()?;
         let session = net.open()?;
         let zerr = |what: &str, e: zenoh::Error| Error::other(format!("worker: cannot {what}: {e}"));
@@ -1044,7 +1052,7 @@ impl WorkerLink {
         let rejections = Rejections::default();
         let start = Instant::now();
         loop {
-            let id = crate::net::random_id();
+            let id = random_id();
             let token = session
                 .liveliness()
                 .declare_token(learn_key(name, &format!("worker/{id:016x}")))
