@@ -17,10 +17,15 @@
 //!    latent sampled from the mixture; every rollout is truncated at the horizon so the
 //!    critic's value is added there; a rollout that terminates restarts from another real
 //!    state. The policy learns from them with a second `learn` call (metrics `imagined/...`).
-//! 4. **World-model update** every `world_model_training.every` iterations (paper: 10) on
+//! 4. **Evaluation** every `eval.every` iterations (and at the end): the deterministic
+//!    policy on `eval.episodes` held-out tracks, with the world model the policy has just
+//!    learnt from (before the update of phase 5); the best-scoring agent is kept as
+//!    `checkpoints/best`.
+//! 5. **World-model update** every `world_model_training.every` iterations (paper: 10) on
 //!    the last rollout's real data: windows of `world_model_training.seq_len` steps that never
-//!    cross an episode end, in batches of `world_model_training.batch`.
-//! 5. A metrics line in `metrics.jsonl`, the same scalars in TensorBoard event files
+//!    cross an episode end, in batches of `world_model_training.batch`. Never in the last
+//!    iteration, so the final agent's policy has learnt from its world model's features.
+//! 6. A metrics line in `metrics.jsonl`, the same scalars in TensorBoard event files
 //!    (`<run>/tensorboard`), `curve.svg` and `curve.png` redrawn, and every
 //!    `checkpoint_every` iterations (and at the end) a checkpoint written atomically.
 //!
@@ -362,10 +367,13 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
 
     for iteration in first_iteration..=iterations {
         let iter_start = Instant::now();
+        // No update in the last iteration: no policy update would follow it, and the run's
+        // final agent would pair the policy with features it never saw.
         let train_wm = agent.world_model.is_some()
             && wmt.every > 0
             && (iteration as usize).is_multiple_of(wmt.every)
-            && (wmt.until == 0 || env_steps < wmt.until);
+            && (wmt.until == 0 || env_steps < wmt.until)
+            && iteration < iterations;
         // ---- 1. real rollout: here, or from the rollout workers -------------------------------
         let mut worker_metrics = Metrics::new();
         let Rollout {
@@ -416,19 +424,9 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
         }
         let learn_s = learn_start.elapsed().as_secs_f64();
 
-        // ---- 4. world-model update ---------------------------------------------------------
-        let wm_start = Instant::now();
-        let mut wm_metrics = Metrics::new();
-        if train_wm && let Some(wm) = &mut agent.world_model {
-            wm_metrics = update_world_model(wm.as_mut(), &real, got, &replay, &wmt, &mut rng)?;
-            if let Some(remote) = &mut remote {
-                remote.world_model_changed();
-            }
-        }
-        let wm_s = wm_start.elapsed().as_secs_f64();
-        drop(real);
-
-        // ---- 5. evaluation on held-out tracks (its time is not training time) ------------------
+        // ---- 4. evaluation on held-out tracks (its time is not training time) ------------------
+        // Before the world-model update: the agent evaluated (and kept as `best`) is the policy
+        // with the world model whose features it has just learnt from.
         let mut eval_metrics = Metrics::new();
         let mut eval_gif = None;
         let eval_now = eval.every > 0 && ((iteration as usize).is_multiple_of(eval.every) || iteration == iterations);
@@ -468,6 +466,18 @@ fn train_with(registry: &Registry, mut config: RunConfig, resume_from: Option<Pa
             eval_time += eval_start.elapsed().as_secs_f64();
             eval_metrics.insert("time/eval_s".into(), eval_time);
         }
+
+        // ---- 5. world-model update ---------------------------------------------------------
+        let wm_start = Instant::now();
+        let mut wm_metrics = Metrics::new();
+        if train_wm && let Some(wm) = &mut agent.world_model {
+            wm_metrics = update_world_model(wm.as_mut(), &real, got, &replay, &wmt, &mut rng)?;
+            if let Some(remote) = &mut remote {
+                remote.world_model_changed();
+            }
+        }
+        let wm_s = wm_start.elapsed().as_secs_f64();
+        drop(real);
 
         // ---- 6. metrics, pictures, checkpoints -------------------------------------------------
         let wall = wall_before + start.elapsed().as_secs_f64() - eval_time_since(eval_time, &saved);

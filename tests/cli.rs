@@ -924,6 +924,30 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
     // Iteration 3 starts at 512 env steps: no update.
     assert!(m[2].get("world_model/sequences").is_none(), "{}", m[2]);
 
+    // The last iteration never updates the world model (no policy update would follow it),
+    // and an evaluation sees the world model its policy has just learnt from: iteration 1's
+    // evaluation is the same, bit for bit, whether iteration 1 updates the world model after
+    // it (`every = 1`) or not (`every = 2`).
+    let evals = |name: &str, every: &str| {
+        let o = train(name, &["run.total_steps=512", every, "eval.every=1", "eval.episodes=3"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        metrics_without_timing(&out.join(name))
+    };
+    let each = evals("each", "world_model_training.every=1");
+    let second = evals("second", "world_model_training.every=2");
+    assert_eq!(each.len(), 2);
+    assert!(each[0].get("world_model/sequences").is_some(), "{}", each[0]);
+    assert!(
+        each[1].get("world_model/sequences").is_none(),
+        "the last iteration: {}",
+        each[1]
+    );
+    assert!(second[0].get("world_model/sequences").is_none(), "{}", second[0]);
+    assert_eq!(
+        each[0]["eval/return_mean"], second[0]["eval/return_mean"],
+        "iteration 1's evaluation must not see its world-model update"
+    );
+
     let o = train("none", &["world_model_training.replay=1.0"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
