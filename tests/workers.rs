@@ -348,7 +348,8 @@ fn uneven_workers_are_a_config_error() {
 
 /// The paper's loop over workers with a real world model: its 22 MB checkpoint goes to the
 /// workers (large messages must not stall zenoh's one runtime thread), they send frames back
-/// every iteration, and the learner trains the world model and imagines from them.
+/// every iteration but the last, and the learner trains the world model and imagines from
+/// them.
 #[test]
 fn the_world_model_loop_runs_over_workers() {
     let dir = tempfile::tempdir().unwrap();
@@ -388,9 +389,12 @@ fn the_world_model_loop_runs_over_workers() {
     assert_eq!(m.len(), 2);
     for x in &m {
         assert_eq!(x["workers/rollouts"], 2.0, "{x}");
-        assert!(x["world_model/sequences"].as_f64().unwrap() > 0.0, "{x}");
         assert!(x["imagined/updates"].as_f64().unwrap() > 0.0, "{x}");
     }
+    // The workers' frames refit the world model; the last iteration never refits (no policy
+    // update would follow it).
+    assert!(m[0]["world_model/sequences"].as_f64().unwrap() > 0.0, "{}", m[0]);
+    assert!(m[1].get("world_model/sequences").is_none(), "{}", m[1]);
 }
 
 /// A peer that joins as a worker and answers every version with a rollout of another shape
