@@ -1,7 +1,7 @@
 """`wmrun export` read back in Python: `wmrun.load_agent` must choose the same actions as
 the Rust agent on the same observations (the export's trace), with the same log-probabilities,
 for a world-model agent on carracing frames (discrete actions) and a vector agent on reach
-(continuous, squashed).
+(continuous: the squashed Gaussian and the Beta head).
 
 Needs the `wmrun` binary: $WMRUN_BIN, else target/debug/wmrun or target/release/wmrun of this
 checkout (bash .ci/test builds it before the Python tests).
@@ -111,34 +111,23 @@ def test_world_model_agent_chooses_the_rust_actions(tmp_path):
     assert mismatched.size == 0, f"actions differ at steps {mismatched[:10]}: {chosen[mismatched[:10]]} vs {wanted[mismatched[:10]]}"
 
 
-def test_vector_agent_with_a_squashed_gaussian(tmp_path):
+@pytest.mark.parametrize(
+    "head, setting",
+    [("gaussian", "policy.normalize_inputs=true"), ("beta", 'policy.box_head="beta"')],
+)
+def test_vector_agent_with_a_continuous_head(tmp_path, head, setting):
     out = train_and_export(
         tmp_path,
         [
             "--env", "reach", "--policy", "ppo-latent",
-            "--set", "run.total_steps=2048", "--set", "policy.normalize_inputs=true",
+            "--set", "run.total_steps=2048", "--set", setting,
         ],
         steps=200,
     )
     spec = json.loads((out / "agent.json").read_text())
     assert spec["world_model"] is None
-    chosen, wanted = replay(out)
-    assert chosen.shape == wanted.shape and chosen.dtype == np.float32
-    np.testing.assert_allclose(chosen, wanted, atol=1e-5)
-    assert np.abs(wanted).max() <= 1.0
-
-
-def test_vector_agent_with_a_beta_head(tmp_path):
-    out = train_and_export(
-        tmp_path,
-        [
-            "--env", "reach", "--policy", "ppo-latent",
-            "--set", "run.total_steps=2048", "--set", 'policy.box_head="beta"',
-        ],
-        steps=200,
-    )
     arch = json.loads(headers(out / "policy.safetensors")[0]["architecture"])
-    assert arch["head"]["type"] == "beta"
+    assert arch["head"]["type"] == head
     chosen, wanted = replay(out)
     assert chosen.shape == wanted.shape and chosen.dtype == np.float32
     np.testing.assert_allclose(chosen, wanted, atol=1e-5)
