@@ -2,12 +2,12 @@
 //! rollout, as a batch the policy learns from.
 
 use crate::agent::Agent;
+use crate::buffer::RolloutBuffer;
 use crate::rollout::RealData;
 use crate::rows::{copy_row, gather, stack};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use wm_core::batch::rollout;
-use wm_core::{ActMode, DType, Error, Result, Tensor, TensorDict};
+use wm_core::{ActMode, Error, Result, Tensor, TensorDict};
 
 /// Phase 3: imagined rollouts from real states of the last rollout, as a rollout batch.
 pub(crate) fn imagine(
@@ -26,10 +26,7 @@ pub(crate) fn imagine(
     let row = |v: &[Tensor], (t, i): (usize, usize)| -> Result<Tensor> { v[t].view().row(i).map(|r| r.to_tensor()) };
     let mut z = stack(&starts.iter().map(|&s| row(&d.latents, s)).collect::<Result<Vec<_>>>()?)?;
     let mut s = stack(&starts.iter().map(|&s| row(&d.states, s)).collect::<Result<Vec<_>>>()?)?;
-    let (mut inputs, mut actions) = (Vec::with_capacity(h), Vec::with_capacity(h));
-    let (mut log_probs, mut values, mut rewards, mut terminated, mut truncated) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let (mut trunc_index, mut trunc_inputs) = (Vec::new(), Vec::new());
+    let mut buf = RolloutBuffer::new(h, m);
     for step in 0..h {
         let f = wm.features(z.view(), s.view())?;
         let out = agent.policy.act(f.view(), ActMode::Stochastic { seed: rng.random() })?;
@@ -48,8 +45,7 @@ pub(crate) fn imagine(
             let f_end = wm.features(z_next.view(), s_next.view())?;
             for (i, &e) in ended.iter().enumerate() {
                 if !e {
-                    trunc_index.push((step * m + i) as i64);
-                    trunc_inputs.push(f_end.view().row(i)?.to_tensor());
+                    buf.truncate_row(i, f_end.view().row(i)?.to_tensor());
                 }
             }
         } else {
@@ -66,34 +62,16 @@ pub(crate) fn imagine(
                 }
             }
         }
-        inputs.push(f);
-        actions.push(out.actions);
-        log_probs.extend(out.log_probs);
-        values.extend(out.values);
-        rewards.extend(p.reward.iter().copied());
-        terminated.extend(ended.iter().map(|&e| e as u8));
-        truncated.extend((0..m).map(|i| (step + 1 == h && !ended[i]) as u8));
+        buf.push(
+            f,
+            out,
+            p.reward.iter().copied(),
+            ended.iter().copied(),
+            ended.iter().map(|&e| step + 1 == h && !e),
+        );
         z = z_next;
         s = s_next;
     }
     let next_inputs = wm.features(z.view(), s.view())?;
-    let k = trunc_index.len();
-    let trunc = if k == 0 {
-        let mut shape = vec![0];
-        shape.extend_from_slice(&next_inputs.shape()[1..]);
-        Tensor::zeros(DType::F32, &shape)
-    } else {
-        stack(&trunc_inputs)?
-    };
-    Ok(TensorDict::new()
-        .with(rollout::INPUTS, stack(&inputs)?)
-        .with(rollout::ACTIONS, stack(&actions)?)
-        .with(rollout::LOG_PROBS, Tensor::from_f32(&[h, m], log_probs)?)
-        .with(rollout::VALUES, Tensor::from_f32(&[h, m], values)?)
-        .with(rollout::REWARDS, Tensor::from_f32(&[h, m], rewards)?)
-        .with(rollout::TERMINATED, Tensor::from_u8(&[h, m], terminated)?)
-        .with(rollout::TRUNCATED, Tensor::from_u8(&[h, m], truncated)?)
-        .with(rollout::NEXT_INPUTS, next_inputs)
-        .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[k], trunc_index)?)
-        .with(rollout::TRUNCATED_INPUTS, trunc))
+    buf.into_batch(next_inputs)
 }

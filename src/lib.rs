@@ -11,6 +11,7 @@
 
 pub mod agent;
 pub mod bench;
+pub(crate) mod buffer;
 pub mod checkpoint;
 pub mod collect;
 pub mod config;
@@ -28,8 +29,10 @@ pub(crate) mod refit;
 pub mod registry;
 pub(crate) mod rollout;
 pub(crate) mod rows;
+pub(crate) mod runlog;
 pub mod serve;
 pub mod stall;
 pub mod train;
 pub mod train_wm;
+pub(crate) mod trainer;
 pub mod workers;

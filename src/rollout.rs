@@ -14,12 +14,12 @@
 #![cfg_attr(not(feature = "zenoh"), allow(dead_code))]
 
 use crate::agent::{Agent, check_act, check_rows};
+use crate::buffer::RolloutBuffer;
 use crate::checkpoint::EpisodeLog;
-use crate::rows::{copy_row, gather, reset_rows, stack};
+use crate::rows::{copy_row, gather, reset_rows};
 use indicatif::ProgressBar;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use wm_core::batch::rollout;
 use wm_core::{ActMode, Error, Result, Tensor, TensorDict, VecEnv};
 
 /// What one real rollout recorded besides the policy's batch, for imagination and the
@@ -79,11 +79,7 @@ pub(crate) fn collect(
     let n = venv.len();
     let mut real = RealData::default();
     let mut episodes = Vec::new();
-    let mut inputs = Vec::with_capacity(t_len);
-    let mut actions = Vec::with_capacity(t_len);
-    let (mut log_probs, mut values, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut terminated, mut truncated) = (Vec::new(), Vec::new());
-    let (mut trunc_index, mut trunc_inputs) = (Vec::new(), Vec::new());
+    let mut buf = RolloutBuffer::new(t_len, n);
     for t in 0..t_len {
         let obs = venv.observations().clone();
         let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
@@ -118,8 +114,7 @@ pub(crate) fn collect(
                     let zf = wm.encode(fin.view())?;
                     let si = gather(s, &[i])?;
                     let f = wm.features(zf.view(), si.view())?;
-                    trunc_index.push((t * n + i) as i64);
-                    trunc_inputs.push(f.view().row(0)?.to_tensor());
+                    buf.truncate_row(i, f.view().row(0)?.to_tensor());
                 }
             }
             if !done_rows.is_empty() {
@@ -129,8 +124,7 @@ pub(crate) fn collect(
         } else {
             for (i, tr) in step.truncated.iter().enumerate() {
                 if *tr && !step.terminated[i] {
-                    trunc_index.push((t * n + i) as i64);
-                    trunc_inputs.push(venv.final_observations().view().row(i)?.to_tensor());
+                    buf.truncate_row(i, venv.final_observations().view().row(i)?.to_tensor());
                 }
             }
         }
@@ -144,13 +138,13 @@ pub(crate) fn collect(
             real.terminated.extend(step.terminated.iter().map(|&d| d as u8));
             real.dones.extend(&dones);
         }
-        inputs.push(x);
-        actions.push(out.actions);
-        log_probs.extend(out.log_probs);
-        values.extend(out.values);
-        rewards.extend(step.rewards.iter().map(|&r| r as f32));
-        terminated.extend(step.terminated.iter().map(|&d| d as u8));
-        truncated.extend(step.truncated.iter().map(|&d| d as u8));
+        buf.push(
+            x,
+            out,
+            step.rewards.iter().map(|&r| r as f32),
+            step.terminated.iter().copied(),
+            step.truncated.iter().copied(),
+        );
         for ep in venv.drain_episodes() {
             episodes.push(EpisodeEnd {
                 t,
@@ -162,23 +156,7 @@ pub(crate) fn collect(
     }
     let obs = venv.observations().clone();
     let (next_inputs, _) = agent.inputs(obs.view(), state.as_ref())?;
-    let m = trunc_index.len();
-    let trunc_tensor = if m == 0 {
-        empty_like_rows(&next_inputs)
-    } else {
-        stack(&trunc_inputs)?
-    };
-    let batch = TensorDict::new()
-        .with(rollout::INPUTS, stack(&inputs)?)
-        .with(rollout::ACTIONS, stack(&actions)?)
-        .with(rollout::LOG_PROBS, Tensor::from_f32(&[t_len, n], log_probs)?)
-        .with(rollout::VALUES, Tensor::from_f32(&[t_len, n], values)?)
-        .with(rollout::REWARDS, Tensor::from_f32(&[t_len, n], rewards)?)
-        .with(rollout::TERMINATED, Tensor::from_u8(&[t_len, n], terminated)?)
-        .with(rollout::TRUNCATED, Tensor::from_u8(&[t_len, n], truncated)?)
-        .with(rollout::NEXT_INPUTS, next_inputs)
-        .with(rollout::TRUNCATED_INDEX, Tensor::from_i64(&[m], trunc_index)?)
-        .with(rollout::TRUNCATED_INPUTS, trunc_tensor);
+    let batch = buf.into_batch(next_inputs)?;
     Ok(Rollout {
         batch,
         real,
@@ -468,6 +446,7 @@ mod tests {
     use crate::registry::Registry;
     use rand::SeedableRng;
     use wm_core::PluginKind;
+    use wm_core::batch::rollout;
 
     /// A rollout of `reach` envs `first..first + n` of a vector, with a random policy.
     fn reach_rollout(first: usize, n: usize, t_len: usize) -> Rollout {

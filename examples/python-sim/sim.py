@@ -58,7 +58,7 @@ class Owner:
 
 
 def busy(o):
-    return (f"busy: {o.name} drives this lockstep simulator (one agent at a time); start another simulator "
+    return (f"busy: {o.name} drives this simulator (one agent at a time); start another simulator "
             f"or wait until that agent closes")
 
 
@@ -139,12 +139,6 @@ class Sim:
 
         if kind == "spec_request":
             return wz.encode("spec", seq, agent, info=self.info)
-        if self.args.mode == "streaming":
-            if kind == "close":  # nothing to release: a streaming simulator has no owner
-                return wz.encode("ok", seq, agent)
-            return error("unsupported", f"simulator `{self.name}` streams: subscribe to "
-                                        f"{wz.key(self.name, 'stream/obs')} and publish actions on "
-                                        f"{wz.key(self.name, 'stream/action')}")
         with self.lock:
             if kind == "open":
                 return self.open(seq, agent, f, error)
@@ -169,6 +163,10 @@ class Sim:
                 log(f"{o.name} closed; free")
                 self.owner = None
                 return wz.encode("ok", seq, agent, key)
+            if self.args.mode == "streaming":
+                return error("unsupported", f"simulator `{self.name}` streams: subscribe to "
+                                            f"{wz.key(self.name, 'stream/obs')} and publish actions, sealed "
+                                            f"with this session, on {wz.key(self.name, 'stream/action')}", key)
 
         def sealed_error(name, message):
             return error(name, message, key)
@@ -233,11 +231,24 @@ class Sim:
         latest = [None]  # (agent, seq, action)
 
         def on_action(sample):
+            payload = sample.payload.to_bytes()
             try:
-                kind, _, seq, agent, f = wz.decode(sample.payload.to_bytes())
+                kind, sealed, seq, agent, f = wz.decode(payload)
                 if kind != "stream_action":
                     raise wz.ProtocolError("unexpected", f"a {kind} message on the action topic")
                 a = self.gym_action(f["action"])
+                # Only the owner's actions: sealed with its session key, each numbered anew.
+                with self.lock:
+                    o = self.owner
+                    why = ("no agent has opened this simulator" if not o
+                           else f"agent {agent:016x} sent it, {o.name} owns the simulator" if o.id != agent
+                           else "not sealed" if not sealed
+                           else "its tag is not the session's" if not wz.verify(payload, o.key)
+                           else "its number was used before (a replay)" if not o.window.accept(seq)
+                           else None)
+                    if why:
+                        raise wz.ProtocolError("unauthenticated", why)
+                    o.last_seen = time.monotonic()
                 if latest[0] is None or latest[0][0] != agent or seq > latest[0][1]:
                     latest[0] = (agent, seq, a)
             except (wz.ProtocolError, ValueError) as e:
@@ -250,13 +261,18 @@ class Sim:
         period, next_t = 1.0 / self.args.rate, time.monotonic()
         while not stop.is_set():
             reward, term, trunc, info = 0.0, False, False, {}
-            if latest[0] is not None:
+            with self.lock:
+                o = self.owner
+            # Only the current owner's action is applied (an earlier owner's is forgotten).
+            if latest[0] is not None and o and latest[0][0] == o.id:
                 _, applied, a = latest[0]
                 obs, reward, term, trunc, info = self.env.step(a)
                 self.obs, step = self.wire_obs(obs), step + 1
             n += 1
-            pub.put(wz.encode("stream_obs", n, 0, episode=self.episode, step=step, action_seq=applied,
-                              reward=reward, terminated=term, truncated=trunc, obs=self.obs, info=info))
+            # Sealed for the owner, if there is one, so that it can tell them from forgeries.
+            pub.put(wz.encode("stream_obs", n, o.id if o else 0, o.key if o else None, episode=self.episode,
+                              step=step, action_seq=applied, reward=reward, terminated=term, truncated=trunc,
+                              obs=self.obs, info=info))
             if term or trunc:
                 obs, _ = self.env.reset()
                 self.obs, self.episode, step = self.wire_obs(obs), self.episode + 1, 0

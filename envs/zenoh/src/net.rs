@@ -480,6 +480,21 @@ impl Agent {
             .is_some_and(|c| c.session.is_some())
     }
 
+    /// The key of the session this process opened with `sim`, if it has one.
+    pub fn session_key(&self, sim: &str) -> Option<SessionKey> {
+        self.claims
+            .lock()
+            .expect("claims")
+            .get(sim)
+            .and_then(|c| c.session.clone())
+    }
+
+    /// The next message number of this agent: requests and streamed actions share one count,
+    /// so a simulator's replay window sees every message of the session in one order.
+    pub fn next_seq(&self) -> u64 {
+        self.seq.fetch_add(1, Ordering::Relaxed) + 1
+    }
+
     /// Forgets the session with `sim` (the simulator said it is not open: it restarted), so
     /// that the next env to claim it opens a new one.
     pub fn forget_session(&self, sim: &str) {
@@ -625,7 +640,7 @@ impl Agent {
         on_reply: impl FnOnce(Message<'_>) -> Result<T>,
     ) -> std::result::Result<T, RequestError> {
         let op = body.kind().op().expect("a request kind");
-        let seq = self.seq.fetch_add(1, Ordering::Relaxed) + 1;
+        let seq = self.next_seq();
         let seal = match &auth {
             ReplyAuth::Session(k) => Some(*k),
             _ => None,

@@ -16,7 +16,11 @@
 //! In **streaming** mode a thread steps the env at [`ServeOptions::rate_hz`], applying the
 //! latest action received on `wmrun/<sim>/stream/action` (none before the first: the current
 //! observation is republished), publishes every observation on `wmrun/<sim>/stream/obs`, and
-//! resets by itself when an episode ends.
+//! resets by itself when an episode ends. Streaming has an owner too: an agent opens the
+//! simulator with the same handshake, and then only actions sealed with its session key, each
+//! numbered above the last one taken, are applied; while it owns the simulator every
+//! observation is sealed with that key, so the owner can tell the simulator's from a forgery
+//! (anyone connected can still read them: nothing is encrypted).
 //!
 //! Requests that do not decode are answered with an error, logged and counted
 //! ([`Server::rejections`]); the env is always called through an [`EnvGuard`].
@@ -178,21 +182,6 @@ impl State {
         if let Body::SpecRequest = body {
             return encode(seq, agent, &Body::Spec(Box::new(self.info.clone())));
         }
-        if self.info.mode == Mode::Streaming {
-            if let Body::Close = body {
-                // Nothing to release: a streaming simulator has no owner.
-                return encode(seq, agent, &Body::Ok);
-            }
-            return err(
-                ErrorCode::Unsupported,
-                format!(
-                    "simulator `{}` streams: subscribe to {} and publish actions on {}",
-                    self.name,
-                    stream_obs_key(&self.name),
-                    stream_action_key(&self.name)
-                ),
-            );
-        }
         if let Body::Open { name: who, hello } = body {
             let hs = Handshake {
                 secret: self.secret.as_ref(),
@@ -264,6 +253,17 @@ impl State {
             let o = self.owner.take().expect("checked");
             log(format!("simulator `{}`: {} closed; free", self.name, o.name));
             return sealed(&Body::Ok);
+        }
+        if self.info.mode == Mode::Streaming {
+            return err(
+                ErrorCode::Unsupported,
+                format!(
+                    "simulator `{}` streams: subscribe to {} and publish actions, sealed with this session, on {}",
+                    self.name,
+                    stream_obs_key(&self.name),
+                    stream_action_key(&self.name)
+                ),
+            );
         }
         match body {
             Body::Reset { seed, options } => match self.env.reset(seed, &options, self.obs.view_mut()) {
@@ -368,8 +368,8 @@ impl State {
 
 fn busy_message(o: &Owner) -> String {
     format!(
-        "busy: {} drives this lockstep simulator (one agent at a time); start another simulator or wait until that \
-         agent closes",
+        "busy: {} drives this simulator (one agent at a time); start another simulator or wait until that agent \
+         closes",
         o.name
     )
 }
@@ -623,6 +623,28 @@ impl Drop for Server {
     }
 }
 
+/// Why a streamed action (`bytes`, with `header`) is not the owner's to apply, or `None` when it
+/// is: it must come from the agent that opened the simulator, be sealed with its session key,
+/// and carry a number not taken before.
+fn stream_owner_takes(s: &mut State, bytes: &[u8], header: crate::protocol::Header) -> Option<String> {
+    let Some(owner) = s.owner.as_mut() else {
+        return Some("no agent has opened this simulator: open it first, then stream actions".into());
+    };
+    let why = if owner.id != header.agent {
+        format!("agent {:016x} sent it, {} owns the simulator", header.agent, owner.name)
+    } else if !header.sealed {
+        format!("not sealed, in the name of {}", owner.name)
+    } else if owner.key.open(bytes).is_none() {
+        format!("its tag is not the session's of {}", owner.name)
+    } else if !owner.window.accept(header.seq) {
+        format!("its number was used before (a replay), in the name of {}", owner.name)
+    } else {
+        owner.last_seen = Instant::now();
+        return None;
+    };
+    Some(why)
+}
+
 /// The streaming loop: reset, then at every tick step with the latest action and publish.
 fn start_streaming(
     session: &zenoh::Session,
@@ -636,6 +658,7 @@ fn start_streaming(
     let latest: Arc<Mutex<Option<(u64, u64, Tensor)>>> = Arc::new(Mutex::new(None));
     let (lt, rj, limits, name) = (latest.clone(), rejections.clone(), opts.limits, opts.name.clone());
     let action_space = state.lock().expect("fresh").info.spec.action_space.clone();
+    let st = state.clone();
     let subscriber = session
         .declare_subscriber(stream_action_key(&opts.name))
         .callback(move |sample| {
@@ -647,14 +670,21 @@ fn start_streaming(
                 }) => {
                     let mut buf = action_space.zeros();
                     match action.write_into(&mut buf.view_mut()) {
-                        Ok(()) => {
-                            let mut l = lt.lock().expect("latest action");
-                            let newer = l.as_ref().is_none_or(|(a, s, _)| *a != header.agent || header.seq > *s);
-                            if newer {
-                                *l = Some((header.agent, header.seq, buf));
+                        Ok(()) => match st
+                            .lock()
+                            .ok()
+                            .and_then(|mut s| stream_owner_takes(&mut s, &bytes, header))
+                        {
+                            Some(why) => (Reason::Unauthenticated, why),
+                            None => {
+                                let mut l = lt.lock().expect("latest action");
+                                let newer = l.as_ref().is_none_or(|(a, s, _)| *a != header.agent || header.seq > *s);
+                                if newer {
+                                    *l = Some((header.agent, header.seq, buf));
+                                }
+                                return;
                             }
-                            return;
-                        }
+                        },
                         Err(e) => (Reason::Unexpected, e.to_string()),
                     }
                 }
@@ -699,7 +729,12 @@ fn start_streaming(
                     obs: WireTensor::View(s.obs.view()),
                     info: t.info.clone(),
                 };
-                if let Err(e) = publisher.put(encode(obs_seq, 0, &body)).wait() {
+                // Sealed for the owner, if there is one; plain for nobody's eyes in particular.
+                let bytes = match &s.owner {
+                    Some(o) => encode_sealed(obs_seq, o.id, &body, Some(&o.key)),
+                    None => encode(obs_seq, 0, &body),
+                };
+                if let Err(e) = publisher.put(bytes).wait() {
                     log(format!("simulator `{name}`: cannot publish an observation: {e}"));
                 }
             };
@@ -723,12 +758,15 @@ fn start_streaming(
             let mut step = 0u64;
             let mut next = Instant::now();
             while !stop.load(Ordering::Relaxed) {
+                let mut s = state.lock().expect("state");
+                // Only the current owner's action is applied (an earlier owner's is forgotten).
+                let owner = s.owner.as_ref().map(|o| o.id);
                 let action = latest
                     .lock()
                     .expect("latest action")
                     .as_ref()
+                    .filter(|(a, _, _)| Some(*a) == owner)
                     .map(|(_, q, a)| (*q, a.clone()));
-                let mut s = state.lock().expect("state");
                 match action {
                     None => publish(&s, step, 0, &wm_core::Transition::default()),
                     Some((q, a)) => {

@@ -2,11 +2,12 @@
 //! observations at their own rate and apply the latest action they received.
 
 use crate::net::{Agent, stream_action_key, stream_obs_key};
-use crate::protocol::{Body, Limits, Message, Mode, Reason, SimInfo, WireTensor, decode, encode};
+use crate::protocol::{Body, Limits, Message, Mode, Reason, SimInfo, WireTensor, decode, encode_sealed};
 use crate::remote::fetch_spec;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use wm_core::{EnvSpec, Error, Info, Result, Tensor, TensorView};
+use wm_zenoh::auth::SessionKey;
 use wm_zenoh::session::log;
 use zenoh::Wait;
 use zenoh::handlers::{RingChannel, RingChannelHandler};
@@ -36,13 +37,17 @@ pub struct StreamObs {
     pub info: Info,
 }
 
-/// Subscribes to a streaming simulator's observations and publishes actions to it.
+/// Subscribes to a streaming simulator's observations and publishes actions to it, in a
+/// session it opens as a lockstep env does: the simulator applies only this client's actions
+/// until it is dropped (which closes the session), and every observation it takes is sealed
+/// with the session's key.
 pub struct StreamClient {
     agent: Arc<Agent>,
     sim: String,
     info: SimInfo,
     limits: Limits,
-    seq: u64,
+    /// The session's key: actions are sealed with it, observations must be.
+    key: SessionKey,
     publisher: Publisher<'static>,
     subscriber: Subscriber<RingChannelHandler<Sample>>,
 }
@@ -71,24 +76,49 @@ impl StreamClient {
                 info.mode
             )));
         }
+        // The session: the simulator applies only the actions of the agent that opened it.
+        match agent.claim(sim, true) {
+            Ok(true) => {}
+            Ok(false) => {
+                return Err(Error::other(format!(
+                    "simulator `{sim}` is already streamed by this process: one client per simulator"
+                )));
+            }
+            Err(e) => return Err(e),
+        }
+        let left = deadline
+            .saturating_duration_since(Instant::now())
+            .max(Duration::from_secs(1));
+        if let Err(e) = agent.open_session(sim, left, limits) {
+            agent.release(sim);
+            return Err(e.into_error(sim));
+        }
+        let key = agent.session_key(sim).expect("just opened");
         let s = agent.session().clone();
         let zerr = |what: &str, e: zenoh::Error| Error::other(format!("simulator `{sim}`: cannot {what}: {e}"));
         let subscriber = s
             .declare_subscriber(stream_obs_key(sim))
             .with(RingChannel::new(16))
             .wait()
-            .map_err(|e| zerr("subscribe to observations", e))?;
+            .map_err(|e| zerr("subscribe to observations", e));
         let publisher = s
             .declare_publisher(stream_action_key(sim))
             .express(true)
             .wait()
-            .map_err(|e| zerr("declare the action publisher", e))?;
+            .map_err(|e| zerr("declare the action publisher", e));
+        let (subscriber, publisher) = match (subscriber, publisher) {
+            (Ok(s), Ok(p)) => (s, p),
+            (Err(e), _) | (_, Err(e)) => {
+                agent.release(sim);
+                return Err(e);
+            }
+        };
         Ok(StreamClient {
             agent,
             sim: sim.to_string(),
             info,
             limits,
-            seq: 0,
+            key,
             publisher,
             subscriber,
         })
@@ -110,15 +140,15 @@ impl StreamClient {
         if let Some(why) = self.info.spec.action_space.why_not_contains(action) {
             return Err(Error::Shape(format!("action for simulator `{}`: {why}", self.sim)));
         }
-        self.seq += 1;
+        let seq = self.agent.next_seq();
         let body = Body::StreamAction {
             action: WireTensor::View(action),
         };
         self.publisher
-            .put(encode(self.seq, self.agent.id(), &body))
+            .put(encode_sealed(seq, self.agent.id(), &body, Some(&self.key)))
             .wait()
             .map_err(|e| Error::other(format!("cannot publish an action to `{}`: {e}", self.sim)))?;
-        Ok(self.seq)
+        Ok(seq)
     }
 
     /// The next observation, waiting at most `timeout`; `None` if none came. Messages that do
@@ -133,6 +163,20 @@ impl StreamClient {
             };
             let bytes = sample.payload().to_bytes();
             let (reason, why) = match decode(&bytes, self.limits) {
+                // Observations published before the session began (or for nobody) are not
+                // this client's: skipped, not rejected.
+                Ok(m) if m.header.agent != self.agent.id() => continue,
+                Ok(m) if !m.header.sealed || self.key.open(&bytes).is_none() => (
+                    Reason::Unauthenticated,
+                    format!(
+                        "an observation in this session's name that {}",
+                        if m.header.sealed {
+                            "the session's key did not seal"
+                        } else {
+                            "is not sealed"
+                        }
+                    ),
+                ),
                 Ok(Message {
                     header,
                     body:
@@ -178,5 +222,21 @@ impl StreamClient {
                 reason.name()
             ));
         }
+    }
+}
+
+impl Drop for StreamClient {
+    /// Closes the session, so that the simulator is free for another agent at once.
+    fn drop(&mut self) {
+        let t = Duration::from_secs(1);
+        let _ = self.agent.request(
+            &self.sim,
+            &Body::Close,
+            crate::protocol::Kind::Ok,
+            t,
+            self.limits,
+            |_| Ok(()),
+        );
+        self.agent.release(&self.sim);
     }
 }

@@ -5,7 +5,7 @@
 use std::time::Duration;
 use wm_core::{Env, EnvExt, Tensor};
 use wm_env_zenoh::protocol::{self, Body, ErrorCode, Limits, Mode, Reason};
-use wm_env_zenoh::{Agent, NetConfig, RemoteEnv, ServeOptions, Server, ZenohEnvConfig};
+use wm_env_zenoh::{Agent, NetConfig, RemoteEnv, ServeOptions, Server, StreamClient, ZenohEnvConfig};
 use wm_zenoh::auth::{Handshake, Secret};
 use zenoh::Wait;
 
@@ -220,4 +220,125 @@ fn with_a_shared_secret_only_agents_that_hold_it_open() {
     let e = cfg.resolved().unwrap_err().to_string();
     assert!(e.contains("zenoh_secret_file") && e.contains("at least 16"), "{e}");
     assert!(Secret::new(b"0123456789abcdef").is_ok());
+}
+
+#[test]
+fn a_streaming_simulator_takes_only_its_owners_actions_and_the_owner_only_its_observations() {
+    let mut opts = ServeOptions::new("live-owned");
+    opts.net.listen = Some(vec![endpoint(17604)]);
+    opts.mode = Mode::Streaming;
+    opts.rate_hz = 200.0;
+    let server = Server::start(reach(), opts).unwrap();
+    let net = env_config("live-owned", 17604).net();
+    // The attacker is a peer the owner talks to as well (as in the lockstep test above), so
+    // it sees the owner's actions.
+    let attacker = NetConfig {
+        listen: Some(vec![endpoint(17614)]),
+        connect: Some(vec![endpoint(17604)]),
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let mut cfg = env_config("live-owned", 17604);
+    cfg.connect = Some(vec![endpoint(17604), endpoint(17614)]);
+    let agent = Agent::open(&cfg.net()).unwrap();
+    let owner = StreamClient::connect(agent.clone(), "live-owned", Duration::from_secs(5), Limits::default()).unwrap();
+    // A second agent cannot stream from it while the owner does.
+    let e = StreamClient::connect(
+        Agent::open(&net).unwrap(),
+        "live-owned",
+        Duration::from_secs(3),
+        Limits::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("busy"), "{e}");
+
+    // The owner's own streamed actions, as the attacker sees them.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _spy = attacker
+        .declare_subscriber("wmrun/live-owned/stream/action")
+        .callback(move |s| {
+            let _ = tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut owner = owner;
+    let act = Tensor::from_f32(&[2], vec![0.5, 0.0]).unwrap();
+    let mut captured = None;
+    for _ in 0..50 {
+        owner.send_action(act.view()).unwrap();
+        if let Ok(b) = rx.recv_timeout(Duration::from_millis(100)) {
+            captured = Some(b);
+            break;
+        }
+    }
+    let captured = captured.expect("the attacker sees the owner's actions");
+    let before = server.rejections().get(Reason::Unauthenticated);
+    // In the owner's name: unsealed, sealed with a key of the attacker's own, and the owner's
+    // own action again (a replay); the numbers are far above the owner's, so an applied one
+    // would show in the observations' action_seq.
+    let id = agent.id();
+    let push = |bytes: Vec<u8>| attacker.put("wmrun/live-owned/stream/action", bytes).wait().unwrap();
+    let forged = Tensor::from_f32(&[2], vec![-1.0, 1.0]).unwrap();
+    let body = Body::StreamAction {
+        action: protocol::WireTensor::View(forged.view()),
+    };
+    push(protocol::encode(1 << 40, id, &body));
+    let hs = Handshake {
+        secret: None,
+        label: wm_env_zenoh::protocol::SIM_LABEL,
+        context: "live-owned",
+        id,
+    };
+    let (_, wrong) = hs.accept(&hs.hello());
+    push(protocol::encode_sealed((1 << 40) + 1, id, &body, Some(&wrong)));
+    push(captured);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while server.rejections().get(Reason::Unauthenticated) < before + 3 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the simulator rejected {}",
+            server.rejections().summary()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // And an observation in the owner's name that the simulator did not seal.
+    let fake = protocol::encode(
+        1 << 41,
+        id,
+        &Body::StreamObs {
+            episode: 1,
+            step: 0,
+            action_seq: 0,
+            reward: 1e6,
+            terminated: false,
+            truncated: false,
+            obs: protocol::WireTensor::View(reach().spec().observation_space.zeros().view()),
+            info: Default::default(),
+        },
+    );
+    attacker.put("wmrun/live-owned/stream/obs", fake).wait().unwrap();
+    let start = std::time::Instant::now();
+    while start.elapsed() < Duration::from_millis(500) {
+        if let Some(o) = owner.recv(Duration::from_millis(100)).unwrap() {
+            assert!(o.action_seq < 1 << 40, "a forged action was applied");
+            assert!(o.seq < 1 << 41 && o.reward < 1e6, "the forged observation was taken");
+        }
+    }
+    assert!(
+        agent.rejections.get(Reason::Unauthenticated) >= 1,
+        "{}",
+        agent.rejections.summary()
+    );
+    // Dropping the owner's client closes its session: another agent streams at once.
+    drop(owner);
+    StreamClient::connect(
+        Agent::open(&net).unwrap(),
+        "live-owned",
+        Duration::from_secs(3),
+        Limits::default(),
+    )
+    .expect("free after the owner closed");
 }
