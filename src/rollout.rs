@@ -81,8 +81,10 @@ pub(crate) fn collect(
     let mut episodes = Vec::new();
     let mut buf = RolloutBuffer::new(t_len, n);
     for t in 0..t_len {
-        let obs = venv.observations().clone();
-        let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
+        // The frames are copied only when they are kept: the inputs are made from the env's
+        // own buffer (the policy's batch holds the inputs, not the frames).
+        let (x, z) = agent.inputs(venv.observations().view(), state.as_ref())?;
+        let obs = keep_real.then(|| venv.observations().clone());
         let out = agent.policy.act(x.view(), ActMode::Stochastic { seed: rng.random() })?;
         check_act(&out, n, &venv.spec().action_space)?;
         let step = venv.step(out.actions.view())?;
@@ -131,7 +133,7 @@ pub(crate) fn collect(
         if let Some(log) = log.as_deref_mut() {
             log.record(&out.actions, &dones)?;
         }
-        if keep_real {
+        if let Some(obs) = obs {
             real.obs.push(obs);
             real.actions.push(out.actions.clone());
             real.rewards.extend(step.rewards.iter().map(|&r| r as f32));
@@ -154,8 +156,7 @@ pub(crate) fn collect(
         }
         bar.inc(n as u64);
     }
-    let obs = venv.observations().clone();
-    let (next_inputs, _) = agent.inputs(obs.view(), state.as_ref())?;
+    let (next_inputs, _) = agent.inputs(venv.observations().view(), state.as_ref())?;
     let batch = buf.into_batch(next_inputs)?;
     Ok(Rollout {
         batch,
