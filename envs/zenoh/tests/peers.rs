@@ -225,22 +225,22 @@ fn with_a_shared_secret_only_agents_that_hold_it_open() {
 #[test]
 fn a_streaming_simulator_takes_only_its_owners_actions_and_the_owner_only_its_observations() {
     let mut opts = ServeOptions::new("live-owned");
-    opts.net.listen = Some(vec![endpoint(17604)]);
+    opts.net.listen = Some(vec![endpoint(17621)]);
     opts.mode = Mode::Streaming;
     opts.rate_hz = 200.0;
     let server = Server::start(reach(), opts).unwrap();
-    let net = env_config("live-owned", 17604).net();
+    let net = env_config("live-owned", 17621).net();
     // The attacker is a peer the owner talks to as well (as in the lockstep test above), so
     // it sees the owner's actions.
     let attacker = NetConfig {
-        listen: Some(vec![endpoint(17614)]),
-        connect: Some(vec![endpoint(17604)]),
+        listen: Some(vec![endpoint(17631)]),
+        connect: Some(vec![endpoint(17621)]),
         ..Default::default()
     }
     .open()
     .unwrap();
-    let mut cfg = env_config("live-owned", 17604);
-    cfg.connect = Some(vec![endpoint(17604), endpoint(17614)]);
+    let mut cfg = env_config("live-owned", 17621);
+    cfg.connect = Some(vec![endpoint(17621), endpoint(17631)]);
     let agent = Agent::open(&cfg.net()).unwrap();
     let owner = StreamClient::connect(agent.clone(), "live-owned", Duration::from_secs(5), Limits::default()).unwrap();
     // A second agent cannot stream from it while the owner does.
