@@ -45,24 +45,10 @@
 use crate::checkpoint::latest_checkpoint;
 use crate::config::RunConfig;
 use crate::registry::Registry;
+pub use crate::trainer::TrainSummary;
 use crate::trainer::Trainer;
 use std::path::{Path, PathBuf};
 use wm_core::{Error, Result};
-
-/// What a finished training run reports.
-#[derive(Clone, Debug)]
-pub struct TrainSummary {
-    /// The run directory.
-    pub dir: PathBuf,
-    /// Iterations run.
-    pub iterations: u64,
-    /// Env steps taken.
-    pub env_steps: u64,
-    /// Mean return over the last episodes (`None` if no episode finished).
-    pub mean_return: Option<f64>,
-    /// Episodes finished.
-    pub episodes: u64,
-}
 
 /// Trains as `config` says, writing everything into a new run directory. A run directory
 /// that already holds a run is refused (nothing of it is touched): continue it with

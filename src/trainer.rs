@@ -14,7 +14,6 @@ use crate::refit::{replay_episodes, update_world_model};
 use crate::registry::Registry;
 use crate::rollout::{Rollout, collect};
 use crate::runlog::{MetricsLine, RunLog};
-use crate::train::TrainSummary;
 use indicatif::ProgressBar;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -23,6 +22,21 @@ use std::time::Instant;
 use wm_core::batch::rollout;
 use wm_core::dataset::Episode;
 use wm_core::{EnvSpec, Error, Metrics, Result, Tensor, VecEnv};
+
+/// What a finished training run reports.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    /// The run directory.
+    pub dir: PathBuf,
+    /// Iterations run.
+    pub iterations: u64,
+    /// Env steps taken.
+    pub env_steps: u64,
+    /// Mean return over the last episodes (`None` if no episode finished).
+    pub mean_return: Option<f64>,
+    /// Episodes finished.
+    pub episodes: u64,
+}
 
 /// What a checkpoint keeps of the loop besides the agent's weights: counters, the return
 /// window and curve, the generator, the envs' episode logs and the world model's state.

@@ -46,6 +46,22 @@ fn secret_file(dir: &std::path::Path, name: &str, secret: &str) -> std::path::Pa
     p
 }
 
+/// An attacker's session and the owner's env config for simulator `sim` on `port`: the
+/// attacker listens on `attacker_port` and connects to the simulator, and the owner connects
+/// to both, so the attacker is a peer the owner talks to and sees what the owner publishes.
+fn attacker_beside(sim: &str, port: u16, attacker_port: u16) -> (zenoh::Session, ZenohEnvConfig) {
+    let attacker = NetConfig {
+        listen: Some(vec![endpoint(attacker_port)]),
+        connect: Some(vec![endpoint(port)]),
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let mut cfg = env_config(sim, port);
+    cfg.connect = Some(vec![endpoint(port), endpoint(attacker_port)]);
+    (attacker, cfg)
+}
+
 /// Sends raw bytes to `wmrun/<sim>/<op>` and returns the decoded reply.
 fn query(session: &zenoh::Session, sim: &str, op: &str, bytes: Vec<u8>) -> (ErrorCode, String) {
     let replies = session
@@ -65,18 +81,9 @@ fn query(session: &zenoh::Session, sim: &str, op: &str, bytes: Vec<u8>) -> (Erro
 #[test]
 fn another_peer_cannot_drive_close_or_replay_in_the_owners_name() {
     let server = serve("owned", 17601, None);
-    // The attacker is a peer the owner talks to as well (it listens where the owner
-    // connects), knows the owner's id (it is in the owner's liveliness token) and watches the
-    // paired topics, so it gets the owner's real step requests.
-    let attacker = NetConfig {
-        listen: Some(vec![endpoint(17611)]),
-        connect: Some(vec![endpoint(17601)]),
-        ..Default::default()
-    }
-    .open()
-    .unwrap();
-    let mut cfg = env_config("owned", 17601);
-    cfg.connect = Some(vec![endpoint(17601), endpoint(17611)]);
+    // The attacker knows the owner's id (it is in the owner's liveliness token) and watches
+    // the paired topics, so it gets the owner's real step requests.
+    let (attacker, cfg) = attacker_beside("owned", 17601, 17611);
     let agent = Agent::open(&cfg.net()).unwrap();
     let mut env = RemoteEnv::with_agent(agent.clone(), cfg).unwrap();
     let act = Tensor::from_f32(&[2], vec![0.1, 0.1]).unwrap();
@@ -230,17 +237,7 @@ fn a_streaming_simulator_takes_only_its_owners_actions_and_the_owner_only_its_ob
     opts.rate_hz = 200.0;
     let server = Server::start(reach(), opts).unwrap();
     let net = env_config("live-owned", 17621).net();
-    // The attacker is a peer the owner talks to as well (as in the lockstep test above), so
-    // it sees the owner's actions.
-    let attacker = NetConfig {
-        listen: Some(vec![endpoint(17631)]),
-        connect: Some(vec![endpoint(17621)]),
-        ..Default::default()
-    }
-    .open()
-    .unwrap();
-    let mut cfg = env_config("live-owned", 17621);
-    cfg.connect = Some(vec![endpoint(17621), endpoint(17631)]);
+    let (attacker, cfg) = attacker_beside("live-owned", 17621, 17631);
     let agent = Agent::open(&cfg.net()).unwrap();
     let owner = StreamClient::connect(agent.clone(), "live-owned", Duration::from_secs(5), Limits::default()).unwrap();
     // A second agent cannot stream from it while the owner does.
