@@ -52,8 +52,9 @@ pub struct RunSection {
     /// Apply the presets of the policy and env (see [`crate::presets`]) under this config.
     /// Default true; a run directory's `config.toml` has them applied already and says false.
     pub presets: bool,
-    /// Which preset: `driving` (the recipe that drives, default) or `paper` (the paper's
-    /// loop); see [`crate::presets`]. `--preset NAME` sets it.
+    /// Which preset: `driving` (the recipe that drives, default), `paper` (the paper's
+    /// loop) or `throttle` (`driving` with a continuous throttle head); see
+    /// [`crate::presets`]. `--preset NAME` sets it.
     pub preset: String,
     /// End a training episode (as truncated, so it is bootstrapped) after this many env steps
     /// in a row without a positive reward (carracing: without a new tile); 0 = never.

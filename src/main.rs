@@ -200,8 +200,9 @@ struct TrainArgs {
     /// Override a config key, e.g. `--set run.seed=3 --set env.discrete=true` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
-    /// The preset the defaults come from: `driving` (default: the recipe that drives) or
-    /// `paper` (the paper's loop); the same as `--set run.preset=NAME`.
+    /// The preset the defaults come from: `driving` (default: the recipe that drives),
+    /// `paper` (the paper's loop) or `throttle` (`driving` with a continuous throttle head);
+    /// the same as `--set run.preset=NAME`.
     #[arg(long, value_name = "NAME")]
     preset: Option<String>,
     /// The run seed (the same as `--set run.seed=N`).

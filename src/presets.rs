@@ -3,13 +3,17 @@
 //! TOML files in `src/presets/`, compiled in, that anyone can read and copy; `wmrun
 //! config` prints the resolved result, so nothing here is hidden.
 //!
-//! `run.preset` (or `--preset NAME`) picks one of two:
+//! `run.preset` (or `--preset NAME`) picks one of two, or a variant of the first:
 //!
 //! | env | policy | `driving` (default) | `paper` |
 //! | --- | --- | --- | --- |
 //! | `carracing` | `ppo-latent` | `carracing-ppo-latent.toml`: the recipe that drives (action repeat 4, discrete actions, `[z, h]` features, a well-pretrained and then fixed world model, PPO that can learn a critic; 2M frames) | `carracing-ppo-latent-paper.toml`: the paper's loop (`[z, ẑ]`, world model refit every 10 iterations, imagination) |
 //! | `carracing` | `ppo-pixels` | `carracing-ppo-pixels.toml`: the pixel baseline under the same env, PPO and frame budget | `carracing-ppo-pixels-paper.toml`: the paper's baseline |
 //! | `gym:CarRacing-*` | either | `car-ppo-paper.toml` (both names) | the same |
+//!
+//! `throttle` is `driving` with, for `ppo-latent` on `carracing`, the keys of
+//! `carracing-ppo-latent-throttle.toml` over it: a continuous `[steer, throttle]` head
+//! (elsewhere it is `driving` itself).
 //!
 //! A world model other than `vae-mdnrnn` chosen by the user (`--world-model`, or a
 //! `[world_model]` section naming another) drops the preset's `[world_model]` section and its
@@ -19,7 +23,10 @@
 use wm_core::{Error, Result};
 
 /// The preset names `run.preset` takes.
-pub const NAMES: [&str; 2] = ["driving", "paper"];
+pub const NAMES: [&str; 3] = ["driving", "paper", "throttle"];
+
+/// What `throttle` sets over `driving` for `ppo-latent` on `carracing`.
+const THROTTLE: &str = include_str!("presets/carracing-ppo-latent-throttle.toml");
 
 /// The tables that only make sense with the preset's world model.
 const WORLD_MODEL_TABLES: [&str; 3] = ["pretrain", "world_model_training", "imagination"];
@@ -64,6 +71,10 @@ pub fn preset(env: &str, policy: &str, world_model: Option<&str>, name: &str) ->
         return Ok(toml::Table::new());
     };
     let mut table: toml::Table = toml::from_str(text).map_err(|e| Error::other(format!("preset {file}: {e}")))?;
+    if name == "throttle" && env == "carracing" && policy == "ppo-latent" {
+        let overlay: toml::Table = toml::from_str(THROTTLE).expect("valid TOML");
+        merge(&mut table, overlay);
+    }
     let gym_latent = env.starts_with("gym:CarRacing") && policy == "ppo-latent";
     if gym_latent && world_model.is_none() {
         let extra: toml::Table = toml::from_str(
@@ -71,14 +82,7 @@ pub fn preset(env: &str, policy: &str, world_model: Option<&str>, name: &str) ->
              [pretrain]\nepisodes = 24\n[world_model]\nname = \"vae-mdnrnn\"\n",
         )
         .expect("valid TOML");
-        for (k, v) in extra {
-            match (table.get_mut(&k), v) {
-                (Some(toml::Value::Table(t)), toml::Value::Table(v)) => t.extend(v),
-                (_, v) => {
-                    table.insert(k, v);
-                }
-            }
-        }
+        merge(&mut table, extra);
     }
     if world_model.is_some_and(|w| w != "vae-mdnrnn") {
         for k in ["world_model"].into_iter().chain(WORLD_MODEL_TABLES) {
@@ -86,6 +90,18 @@ pub fn preset(env: &str, policy: &str, world_model: Option<&str>, name: &str) ->
         }
     }
     Ok(table)
+}
+
+/// Sets every key of `over` in `table`, table by table.
+fn merge(table: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (table.get_mut(&k), v) {
+            (Some(toml::Value::Table(t)), toml::Value::Table(v)) => t.extend(v),
+            (_, v) => {
+                table.insert(k, v);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -136,6 +152,36 @@ mod tests {
         // The same with the world model named on the command line.
         let named = load("carracing", "ppo-latent", &[], Some("vae-mdnrnn"));
         assert_eq!(named, c);
+    }
+
+    #[test]
+    fn the_throttle_preset_is_the_driving_recipe_with_a_throttle_axis() {
+        let d = load("carracing", "ppo-latent", &[], None);
+        let mut t = load("carracing", "ppo-latent", &["run.preset=\"throttle\""], None);
+        assert_eq!(t.env.config["continuous"], true);
+        assert_eq!(t.env.config["throttle_axis"], true);
+        assert_eq!(t.policy.config["init_log_std"], -0.5);
+        assert_eq!(t.policy.config["ent_coef"], 0.005);
+        // Nothing else differs from the default: with the default's values of those four
+        // keys put back, the two configs are equal.
+        let put_back = |to: &mut serde_json::Value, from: &serde_json::Value, k: &str| {
+            let to = to.as_object_mut().unwrap();
+            match from.get(k) {
+                Some(v) => to.insert(k.into(), v.clone()),
+                None => to.remove(k),
+            };
+        };
+        for k in ["continuous", "throttle_axis"] {
+            put_back(&mut t.env.config, &d.env.config, k);
+        }
+        for k in ["init_log_std", "ent_coef"] {
+            put_back(&mut t.policy.config, &d.policy.config, k);
+        }
+        t.run.preset = d.run.preset.clone();
+        assert_eq!(t, d);
+        // For the pixel baseline it is the driving preset.
+        let p = load("carracing", "ppo-pixels", &["run.preset=\"throttle\""], None);
+        assert_eq!(p.env.config["continuous"], false);
     }
 
     #[test]
