@@ -62,6 +62,31 @@ fn attacker_beside(sim: &str, port: u16, attacker_port: u16) -> (zenoh::Session,
     (attacker, cfg)
 }
 
+/// The open handshake a peer without a secret makes for simulator `sim` under agent `id`.
+fn handshake_without_secret(sim: &'static str, id: u64) -> Handshake<'static> {
+    Handshake {
+        secret: None,
+        label: wm_env_zenoh::protocol::SIM_LABEL,
+        context: sim,
+        id,
+    }
+}
+
+/// The attacker's subscriber to `key` and the payloads it receives (after a moment for the
+/// subscription to reach the other peers).
+fn spy(attacker: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, std::sync::mpsc::Receiver<Vec<u8>>) {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let sub = attacker
+        .declare_subscriber(key.to_string())
+        .callback(move |s| {
+            let _ = tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    (sub, rx)
+}
+
 /// Sends raw bytes to `wmrun/<sim>/<op>` and returns the decoded reply.
 fn query(session: &zenoh::Session, sim: &str, op: &str, bytes: Vec<u8>) -> (ErrorCode, String) {
     let replies = session
@@ -88,15 +113,7 @@ fn another_peer_cannot_drive_close_or_replay_in_the_owners_name() {
     let mut env = RemoteEnv::with_agent(agent.clone(), cfg).unwrap();
     let act = Tensor::from_f32(&[2], vec![0.1, 0.1]).unwrap();
     env.reset_owned(Some(1)).unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    let _spy = attacker
-        .declare_subscriber("wmrun/owned/call/step")
-        .callback(move |s| {
-            let _ = tx.send(s.payload().to_bytes().into_owned());
-        })
-        .wait()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(300));
+    let (_spy, rx) = spy(&attacker, "wmrun/owned/call/step");
     let mut captured = None;
     // Up to 10 s: on a loaded machine the paired topics may take a while to match.
     for _ in 0..50 {
@@ -120,12 +137,7 @@ fn another_peer_cannot_drive_close_or_replay_in_the_owners_name() {
     let (code, m) = query(&attacker, "owned", "close", protocol::encode(2, id, &Body::Close));
     assert_eq!(code, ErrorCode::Unauthenticated, "{m}");
     // A key of the attacker's own making does not pass either.
-    let hs = Handshake {
-        secret: None,
-        label: wm_env_zenoh::protocol::SIM_LABEL,
-        context: "owned",
-        id,
-    };
+    let hs = handshake_without_secret("owned", id);
     let (_, wrong) = hs.accept(&hs.hello());
     let forged = protocol::encode_sealed(3, id, &Body::Close, Some(&wrong));
     let (code, m) = query(&attacker, "owned", "close", forged);
@@ -252,15 +264,7 @@ fn a_streaming_simulator_takes_only_its_owners_actions_and_the_owner_only_its_ob
     assert!(e.contains("busy"), "{e}");
 
     // The owner's own streamed actions, as the attacker sees them.
-    let (tx, rx) = std::sync::mpsc::channel();
-    let _spy = attacker
-        .declare_subscriber("wmrun/live-owned/stream/action")
-        .callback(move |s| {
-            let _ = tx.send(s.payload().to_bytes().into_owned());
-        })
-        .wait()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(300));
+    let (_spy, rx) = spy(&attacker, "wmrun/live-owned/stream/action");
     let mut owner = owner;
     let act = Tensor::from_f32(&[2], vec![0.5, 0.0]).unwrap();
     let mut captured = None;
@@ -283,12 +287,7 @@ fn a_streaming_simulator_takes_only_its_owners_actions_and_the_owner_only_its_ob
         action: protocol::WireTensor::View(forged.view()),
     };
     push(protocol::encode(1 << 40, id, &body));
-    let hs = Handshake {
-        secret: None,
-        label: wm_env_zenoh::protocol::SIM_LABEL,
-        context: "live-owned",
-        id,
-    };
+    let hs = handshake_without_secret("live-owned", id);
     let (_, wrong) = hs.accept(&hs.hello());
     push(protocol::encode_sealed((1 << 40) + 1, id, &body, Some(&wrong)));
     push(captured);
