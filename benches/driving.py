@@ -7,8 +7,10 @@ Each RUN_DIR is a `wmrun train` run with `eval.every` set (its metrics.jsonl has
 Runs whose names differ only in a trailing `-s<seed>` are one configuration: the plot shows
 their mean with the min-max band, the table one row per run. Writes OUT_PREFIX.png (eval mean
 over env frames and over wall-clock minutes) and OUT_PREFIX.md (the table), and prints the
-table. An `eval.json` in a run directory (from `wmrun eval RUN --episodes 100`) adds its
-100-track score to the row.
+table. The 100-track reports in a run directory (`eval.json` from `wmrun eval RUN --episodes
+100`, and `eval-best.json` or `eval-latest.json` beside it) add their scores to the row: the
+run's agent (checkpoint `best`, the default of `wmrun eval` since the sixth session) and its
+latest checkpoint, each as its report's `checkpoint` field says.
 """
 
 import json
@@ -86,7 +88,8 @@ def main():
 
     header = (
         "| run | eval @0.5M | @1M | @2M | best (frames) | frames to 500 / 800 / 900 | minutes to 500 / 800 / 900 "
-        "| us per frame | 100 tracks (latest) |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+        "| us per frame | 100 tracks: the run's agent (best) | 100 tracks: latest |\n"
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
     )
     lines = []
     for r in runs:
@@ -98,17 +101,20 @@ def main():
         minutes = " / ".join(fmt(first(rows, t, "wall_time_s"), "min") for t in (500, 800, 900))
         last = rows[-1]
         us = 1e6 * last["wall_time_s"] / max(last["frames"], 1)
-        final = "-"
-        ej = r / "eval.json"
-        if ej.exists():
+        scores = {"best": "-", "latest": "-"}
+        for name in ("eval.json", "eval-best.json", "eval-latest.json"):
+            ej = r / name
+            if not ej.exists():
+                continue
             e = json.loads(ej.read_text())
             share = e.get("share_at_threshold")
-            final = f"{e['mean']:.1f} +- {e['std']:.1f}, min {e['min']:.0f}" + (
+            kind = "best" if e.get("checkpoint") == "best" else "latest"
+            scores[kind] = f"{e['mean']:.1f} +- {e['std']:.1f}, min {e['min']:.0f}" + (
                 f", {100 * share:.0f}% >= 900" if share is not None else ""
             )
         lines.append(
             f"| {r.name} | {fmt(at(rows, 0.5e6))} | {fmt(at(rows, 1e6))} | {fmt(at(rows, 2e6))} "
-            f"| {best['eval/return_mean']:.0f} ({fmt(best['frames'], 'M')}) | {frames} | {minutes} | {us:.0f} | {final} |"
+            f"| {best['eval/return_mean']:.0f} ({fmt(best['frames'], 'M')}) | {frames} | {minutes} | {us:.0f} | {scores['best']} | {scores['latest']} |"
         )
     table = header + "\n".join(lines) + "\n"
     out.with_suffix(".md").write_text(table)

@@ -367,13 +367,35 @@ pub(crate) fn write_checkpoint(dir: &Path, agent: &Agent, st: &TrainerState) -> 
     commit_checkpoint(dir, &ckpt)
 }
 
-/// Saves `agent` as `<run>/checkpoints/best`, replacing the previous best only once the new
-/// one is complete.
-pub(crate) fn save_best(agent: &Agent, dir: &Path) -> Result<()> {
+/// What `checkpoints/best/best.json` says of the best agent: when it was kept and what it
+/// scored on the validation tracks (`eval.seed..`, never `wmrun eval`'s test range).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BestInfo {
+    /// The iteration after whose policy update it was evaluated.
+    pub iteration: u64,
+    /// Env steps (decisions) it had trained for.
+    pub env_steps: u64,
+    /// Env frames it had trained on (decisions times the action repeat, with pretraining's).
+    pub frames: u64,
+    /// Mean return on the validation tracks.
+    pub validation_mean: f64,
+    /// Number of validation tracks.
+    pub validation_episodes: usize,
+    /// Seed of the first validation track.
+    pub validation_seed: u64,
+}
+
+/// The name of [`BestInfo`]'s file in `checkpoints/best`.
+pub const BEST_INFO: &str = "best.json";
+
+/// Saves `agent` as `<run>/checkpoints/best` with `info`, replacing the previous best only
+/// once the new one is complete.
+pub(crate) fn save_best(agent: &Agent, dir: &Path, info: &BestInfo) -> Result<()> {
     let root = dir.join("checkpoints");
     let tmp = root.join("best.tmp");
     let _ = std::fs::remove_dir_all(&tmp);
     agent.save(&tmp)?;
+    wm_core::write_atomic(&tmp.join(BEST_INFO), serde_json::to_string_pretty(info)?.as_bytes())?;
     let best = root.join("best");
     let old = root.join("best.old");
     let _ = std::fs::remove_dir_all(&old);
@@ -383,6 +405,12 @@ pub(crate) fn save_best(agent: &Agent, dir: &Path) -> Result<()> {
     std::fs::rename(&tmp, &best).map_err(|e| Error::Io(format!("cannot write {}: {e}", best.display())))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
+}
+
+/// The [`BestInfo`] of checkpoint directory `ckpt`, if it is a best agent that has one.
+pub fn best_info(ckpt: &Path) -> Option<BestInfo> {
+    let text = std::fs::read_to_string(ckpt.join(BEST_INFO)).ok()?;
+    serde_json::from_str(&text).ok()
 }
 
 #[cfg(test)]

@@ -53,8 +53,8 @@ pub struct RunSection {
     /// Default true; a run directory's `config.toml` has them applied already and says false.
     pub presets: bool,
     /// Which preset: `driving` (the recipe that drives, default), `paper` (the paper's
-    /// loop) or `throttle` (`driving` with a continuous throttle head); see
-    /// [`crate::presets`]. `--preset NAME` sets it.
+    /// loop) or `discrete` (`driving` with Gymnasium's five discrete actions; `throttle` is
+    /// an older name of `driving`); see [`crate::presets`]. `--preset NAME` sets it.
     pub preset: String,
     /// End a training episode (as truncated, so it is bootstrapped) after this many env steps
     /// in a row without a positive reward (carracing: without a new tile); 0 = never.

@@ -49,6 +49,9 @@ pub struct EvalOptions {
     pub stochastic: bool,
     /// Show a progress bar.
     pub progress: bool,
+    /// Play another env that stands in for the trained one: `gym:CarRacing-v3` for a run
+    /// trained on `carracing` ([`crate::gym_eval`]). Default none: the run's own env.
+    pub env: Option<String>,
 }
 
 impl Default for EvalOptions {
@@ -62,6 +65,7 @@ impl Default for EvalOptions {
             threads: 0,
             stochastic: false,
             progress: true,
+            env: None,
         }
     }
 }
@@ -215,13 +219,12 @@ impl Env for SeedList {
 }
 
 /// The training episode seeds a run's checkpoint accounts for: every episode each local env
-/// started, and pretraining's first seeded episodes.
-fn training_seeds(config: &RunConfig, ckpt: &Path) -> HashSet<u64> {
+/// started, and pretraining's first seeded episodes. A checkpoint without the loop's state
+/// (`checkpoints/best`, kept during training) is checked against the run's latest
+/// checkpoint, which accounts for every episode before it and after.
+fn training_seeds(config: &RunConfig, run_dir: &Path, ckpt: &Path) -> HashSet<u64> {
     let mut seeds = HashSet::new();
-    let Ok(text) = std::fs::read_to_string(ckpt.join("trainer.json")) else {
-        return seeds;
-    };
-    let Ok(st) = serde_json::from_str::<serde_json::Value>(&text) else {
+    let Some(st) = trainer_json(run_dir, ckpt) else {
         return seeds;
     };
     let envs = st.get("envs").and_then(|e| e.as_array()).cloned().unwrap_or_default();
@@ -240,7 +243,21 @@ fn training_seeds(config: &RunConfig, ckpt: &Path) -> HashSet<u64> {
     seeds
 }
 
+/// The loop's state of checkpoint `ckpt`, else that of the run's latest checkpoint.
+fn trainer_json(run_dir: &Path, ckpt: &Path) -> Option<serde_json::Value> {
+    let read = |c: &Path| {
+        std::fs::read_to_string(c.join("trainer.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    };
+    read(ckpt).or_else(|| read(&crate::checkpoint::latest_checkpoint(run_dir).ok()?))
+}
+
+/// Env steps the agent of `ckpt` had trained for (a best agent's from its `best.json`).
 fn trained_steps(ckpt: &Path) -> u64 {
+    if let Some(b) = crate::checkpoint::best_info(ckpt) {
+        return b.env_steps;
+    }
     std::fs::read_to_string(ckpt.join("trainer.json"))
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
@@ -277,9 +294,10 @@ pub fn agent_of(
     Ok((envs_config, config, spec, agent))
 }
 
-/// Evaluates the agent stored in `run_dir` (its latest checkpoint).
+/// Evaluates the agent of `run_dir` ([`crate::export::checkpoint_dir`]'s `agent`: the best
+/// of its validation evaluations, else its latest checkpoint).
 pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<EvalReport> {
-    let ckpt = crate::checkpoint::latest_checkpoint(run_dir)?;
+    let ckpt = crate::export::checkpoint_dir(run_dir, crate::export::AGENT)?;
     eval_checkpoint(registry, run_dir, &ckpt, opts)
 }
 
@@ -289,7 +307,7 @@ pub fn eval_checkpoint(registry: &Registry, run_dir: &Path, ckpt: &Path, opts: &
         return Err(Error::config("--episodes", "must be at least 1"));
     }
     let config = run_config(run_dir)?;
-    let training = training_seeds(&config, ckpt);
+    let training = training_seeds(&config, run_dir, ckpt);
     let end = opts
         .seed
         .checked_add(opts.episodes as u64)
@@ -304,8 +322,23 @@ pub fn eval_checkpoint(registry: &Registry, run_dir: &Path, ckpt: &Path, opts: &
             ),
         ));
     }
-    let (envs_config, _, spec, mut agent) = agent_of(registry, config, ckpt)?;
-    let (returns, lengths) = play(registry, &envs_config, &mut agent, opts)?;
+    let (envs_config, _, mut spec, mut agent) = agent_of(registry, config, ckpt)?;
+    let (returns, lengths) = match &opts.env {
+        None => play(registry, &envs_config, &mut agent, opts)?,
+        Some(name) => {
+            if !name.strip_prefix("gym:").is_some_and(|id| id.starts_with("CarRacing")) {
+                return Err(Error::config(
+                    "--env",
+                    format!(
+                        "`{name}`: eval plays a run's own env, or Gymnasium's `gym:CarRacing-v3` for a carracing run"
+                    ),
+                ));
+            }
+            let envs = crate::gym_eval::gym_envs(registry, &envs_config, &spec, name, env_count(opts))?;
+            spec.id = envs[0].spec().id;
+            play_envs(envs, &mut agent, opts)?
+        }
+    };
     let threshold = spec.metadata.get("reward_threshold").and_then(|t| t.as_f64());
     Ok(EvalReport {
         run: run_dir.display().to_string(),
@@ -331,17 +364,27 @@ pub fn play(
     opts: &EvalOptions,
 ) -> Result<(Vec<f64>, Vec<u64>)> {
     let mut config = config.clone();
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let n = match opts.num_envs {
+    let envs = make_envs(registry, &mut config, env_count(opts))?;
+    play_envs(envs, agent, opts)
+}
+
+/// How many envs an evaluation steps together.
+fn env_count(opts: &EvalOptions) -> usize {
+    match opts.num_envs {
         0 => opts.episodes.min(20),
         k => k.min(opts.episodes),
-    };
+    }
+}
+
+/// [`play`] on the given envs (at least one; as many as [`env_count`] says).
+fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> Result<(Vec<f64>, Vec<u64>)> {
+    let n = envs.len();
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let threads = match opts.threads {
         0 => cores,
         t => t,
     }
     .min(n);
-    let envs = make_envs(registry, &mut config, n)?;
     let spec = envs[0].spec();
     // Env j plays episodes j, j + n, j + 2n, ...
     let per_env: Vec<Vec<u64>> = (0..n)
@@ -480,16 +523,25 @@ mod tests {
     fn training_seeds_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let cfg = config(&["run.seed=3", "run.num_envs=2"]);
-        let ckpt = dir.path().join("iter-1");
+        let ckpt = dir.path().join("checkpoints").join("iter-1");
         std::fs::create_dir_all(&ckpt).unwrap();
         std::fs::write(
             ckpt.join("trainer.json"),
             r#"{"envs": [{"episode": 4}, {"episode": 0}], "env_steps": 10}"#,
         )
         .unwrap();
-        let seeds = training_seeds(&cfg, &ckpt);
+        let seeds = training_seeds(&cfg, dir.path(), &ckpt);
         assert_eq!(seeds.len(), 6);
         assert!(seeds.contains(&episode_seed(3, 0, 4)) && seeds.contains(&episode_seed(3, 1, 0)));
         assert!(!seeds.contains(&episode_seed(3, 1, 1)));
+        // A best agent (no loop state of its own) is checked against the latest checkpoint.
+        let best = dir.path().join("checkpoints").join("best");
+        std::fs::create_dir_all(&best).unwrap();
+        assert!(
+            training_seeds(&cfg, dir.path(), &best).is_empty(),
+            "no latest checkpoint yet"
+        );
+        std::fs::write(dir.path().join("checkpoints").join("latest"), "iter-1").unwrap();
+        assert_eq!(training_seeds(&cfg, dir.path(), &best), seeds);
     }
 }

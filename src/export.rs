@@ -278,9 +278,21 @@ fn trace_bytes(tensors: &[(&str, &Tensor)]) -> Result<Vec<u8>> {
     safetensors::tensor::serialize(views, Some(meta)).map_err(|e| Error::other(e.to_string()))
 }
 
-/// The checkpoint a `--checkpoint` value names in `run_dir`: `latest` (the default), or a
-/// directory under `checkpoints/` (`best`, `iter-NNNNNNNN`).
+/// The `--checkpoint` value of the run's agent (the default of `wmrun eval` and `export`).
+pub const AGENT: &str = "agent";
+
+/// The checkpoint a `--checkpoint` value names in `run_dir`: `agent` (the default: the run's
+/// agent, which is `best` when the run evaluated itself on its validation tracks during
+/// training, `eval.every`, and `latest` otherwise), `latest`, or a directory under
+/// `checkpoints/` (`best`, `iter-NNNNNNNN`).
 pub fn checkpoint_dir(run_dir: &Path, name: &str) -> Result<PathBuf> {
+    if name == AGENT {
+        let best = run_dir.join("checkpoints").join("best");
+        if crate::files::existing(&best, crate::files::POLICY).exists() {
+            return Ok(best);
+        }
+        return crate::checkpoint::latest_checkpoint(run_dir);
+    }
     if name == "latest" {
         return crate::checkpoint::latest_checkpoint(run_dir);
     }

@@ -19,6 +19,7 @@ pub mod dream;
 pub mod eval;
 pub mod export;
 pub mod files;
+pub mod gym_eval;
 pub(crate) mod imagine;
 pub mod pictures;
 pub mod plot;

@@ -65,8 +65,9 @@ struct ExportArgs {
     run: PathBuf,
     /// The directory to write (agent.json, policy.safetensors, world_model.safetensors).
     out: PathBuf,
-    /// Which checkpoint: `latest`, `best`, or a directory name under checkpoints/.
-    #[arg(long, default_value = "latest")]
+    /// Which checkpoint: `agent` (default: `best` when the run kept one, else `latest`),
+    /// `latest`, `best`, or a directory name under checkpoints/.
+    #[arg(long, default_value = "agent")]
     checkpoint: String,
     /// Also record this many steps of the agent (observations and actions) as
     /// trace.safetensors, to check another implementation against.
@@ -201,8 +202,8 @@ struct TrainArgs {
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
     /// The preset the defaults come from: `driving` (default: the recipe that drives),
-    /// `paper` (the paper's loop) or `throttle` (`driving` with a continuous throttle head);
-    /// the same as `--set run.preset=NAME`.
+    /// `paper` (the paper's loop) or `discrete` (`driving` with Gymnasium's five discrete
+    /// actions; `throttle` is an older name of `driving`); the same as `--set run.preset=NAME`.
     #[arg(long, value_name = "NAME")]
     preset: Option<String>,
     /// The run seed (the same as `--set run.seed=N`).
@@ -243,13 +244,21 @@ struct EvalArgs {
     /// Sample actions instead of taking the policy's most likely ones.
     #[arg(long)]
     stochastic: bool,
-    /// Which checkpoint: `latest` (default) or `best` (the best-scoring one of the evaluations
-    /// during training, `eval.every`), or a directory name under `checkpoints/`.
-    #[arg(long, default_value = "latest")]
+    /// Which checkpoint: `agent` (default: the run's agent, `best` when the run kept one,
+    /// else `latest`), `best` (the best-scoring one of the validation evaluations during
+    /// training, `eval.every`, on tracks apart from this command's), `latest`, or a directory
+    /// name under `checkpoints/`.
+    #[arg(long, default_value = "agent")]
     checkpoint: String,
     /// Where to write the report as JSON (default: eval.json in the run directory).
     #[arg(long, value_name = "FILE.json")]
     json: Option<PathBuf>,
+    /// Drive another env that stands in for the trained one: `gym:CarRacing-v3`, Gymnasium's
+    /// own CarRacing through the bridge, for a run trained on `carracing` (its frames
+    /// resized, its actions and action repeat as trained; docs/GYM.md). Write the report
+    /// elsewhere with --json.
+    #[arg(long, value_name = "ENV")]
+    env: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -357,6 +366,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 threads: a.threads,
                 stochastic: a.stochastic,
                 progress: true,
+                env: a.env.clone(),
             };
             let start = std::time::Instant::now();
             let ckpt = wmrun::export::checkpoint_dir(&a.run, &a.checkpoint)?;
@@ -618,6 +628,20 @@ fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
         "run directory: {} (config.toml, metrics.jsonl, curve.svg, tensorboard/, checkpoints/)",
         s.dir.display()
     );
+    let agent = wmrun::export::checkpoint_dir(&s.dir, wmrun::export::AGENT)?;
+    match wmrun::checkpoint::best_info(&agent) {
+        Some(b) => println!(
+            "the run's agent: {} (the best of its validation evaluations: {:.1} on {} tracks at iteration {}, {} frames); \
+             `wmrun eval {}` tests it on tracks never used",
+            agent.display(),
+            b.validation_mean,
+            b.validation_episodes,
+            b.iteration,
+            b.frames,
+            s.dir.display()
+        ),
+        None => println!("the run's agent: {}", agent.display()),
+    }
     Ok(ExitCode::SUCCESS)
 }
 

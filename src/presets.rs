@@ -7,13 +7,14 @@
 //!
 //! | env | policy | `driving` (default) | `paper` |
 //! | --- | --- | --- | --- |
-//! | `carracing` | `ppo-latent` | `carracing-ppo-latent.toml`: the recipe that drives (action repeat 4, discrete actions, `[z, h]` features, a well-pretrained and then fixed world model, PPO that can learn a critic; 2M frames) | `carracing-ppo-latent-paper.toml`: the paper's loop (`[z, ẑ]`, world model refit every 10 iterations, imagination) |
-//! | `carracing` | `ppo-pixels` | `carracing-ppo-pixels.toml`: the pixel baseline under the same env, PPO and frame budget | `carracing-ppo-pixels-paper.toml`: the paper's baseline |
+//! | `carracing` | `ppo-latent` | `carracing-ppo-latent.toml`: the recipe that drives (action repeat 4, a continuous `[steer, throttle]` head, `[z, h]` features, a well-pretrained world model refit on its own rollouts, PPO that can learn a critic; 2M frames) | `carracing-ppo-latent-paper.toml`: the paper's loop (`[z, ẑ]`, world model refit every 10 iterations, imagination) |
+//! | `carracing` | `ppo-pixels` | `carracing-ppo-pixels.toml`: the pixel baseline under the same env, PPO and frame budget (discrete actions) | `carracing-ppo-pixels-paper.toml`: the paper's baseline |
 //! | `gym:CarRacing-*` | either | `car-ppo-paper.toml` (both names) | the same |
 //!
-//! `throttle` is `driving` with, for `ppo-latent` on `carracing`, the keys of
-//! `carracing-ppo-latent-throttle.toml` over it: a continuous `[steer, throttle]` head
-//! (elsewhere it is `driving` itself).
+//! `discrete` is `driving` with, for `ppo-latent` on `carracing`, the keys of
+//! `carracing-ppo-latent-discrete.toml` over it: Gymnasium's five discrete actions, the
+//! default until the sixth session (elsewhere it is `driving` itself). `throttle`, the name
+//! the continuous head had while it was not the default, is `driving`.
 //!
 //! A world model other than `vae-mdnrnn` chosen by the user (`--world-model`, or a
 //! `[world_model]` section naming another) drops the preset's `[world_model]` section and its
@@ -23,10 +24,13 @@
 use wm_core::{Error, Result};
 
 /// The preset names `run.preset` takes.
-pub const NAMES: [&str; 3] = ["driving", "paper", "throttle"];
+pub const NAMES: [&str; 4] = ["driving", "paper", "discrete", "throttle"];
 
-/// What `throttle` sets over `driving` for `ppo-latent` on `carracing`.
-const THROTTLE: &str = include_str!("presets/carracing-ppo-latent-throttle.toml");
+/// What `discrete` sets over `driving` for `ppo-latent` on `carracing`.
+const DISCRETE: &str = include_str!("presets/carracing-ppo-latent-discrete.toml");
+
+/// The keys of `driving`'s Gaussian head that `discrete` drops.
+const GAUSSIAN_KEYS: [&str; 2] = ["init_log_std", "init_action"];
 
 /// The tables that only make sense with the preset's world model.
 const WORLD_MODEL_TABLES: [&str; 3] = ["pretrain", "world_model_training", "imagination"];
@@ -71,8 +75,13 @@ pub fn preset(env: &str, policy: &str, world_model: Option<&str>, name: &str) ->
         return Ok(toml::Table::new());
     };
     let mut table: toml::Table = toml::from_str(text).map_err(|e| Error::other(format!("preset {file}: {e}")))?;
-    if name == "throttle" && env == "carracing" && policy == "ppo-latent" {
-        let overlay: toml::Table = toml::from_str(THROTTLE).expect("valid TOML");
+    if name == "discrete" && env == "carracing" && policy == "ppo-latent" {
+        if let Some(toml::Value::Table(p)) = table.get_mut("policy") {
+            for k in GAUSSIAN_KEYS {
+                p.remove(k);
+            }
+        }
+        let overlay: toml::Table = toml::from_str(DISCRETE).expect("valid TOML");
         merge(&mut table, overlay);
     }
     let gym_latent = env.starts_with("gym:CarRacing") && policy == "ppo-latent";
@@ -143,7 +152,10 @@ mod tests {
         assert_eq!(c.run.stall_steps, 25);
         assert_eq!(c.env.config["frame_skip"], 4);
         assert_eq!(c.env.config["max_steps"], 250);
-        assert_eq!(c.env.config["continuous"], false);
+        assert_eq!(c.env.config["continuous"], true);
+        assert_eq!(c.env.config["throttle_axis"], true);
+        assert_eq!(c.policy.config["init_log_std"], -0.5);
+        assert_eq!(c.policy.config["ent_coef"], 0.005);
         assert_eq!(c.policy.config["clip_vloss"], false);
         assert_eq!(c.policy.config["normalize_inputs"], true);
         // The frame budget: pretraining episodes plus decisions times the repeat.
@@ -155,15 +167,17 @@ mod tests {
     }
 
     #[test]
-    fn the_throttle_preset_is_the_driving_recipe_with_a_throttle_axis() {
+    fn the_discrete_preset_is_the_driving_recipe_with_discrete_actions() {
         let d = load("carracing", "ppo-latent", &[], None);
-        let mut t = load("carracing", "ppo-latent", &["run.preset=\"throttle\""], None);
-        assert_eq!(t.env.config["continuous"], true);
-        assert_eq!(t.env.config["throttle_axis"], true);
-        assert_eq!(t.policy.config["init_log_std"], -0.5);
-        assert_eq!(t.policy.config["ent_coef"], 0.005);
-        // Nothing else differs from the default: with the default's values of those four
-        // keys put back, the two configs are equal.
+        let mut t = load("carracing", "ppo-latent", &["run.preset=\"discrete\""], None);
+        assert_eq!(t.env.config["continuous"], false);
+        assert_eq!(t.env.config["throttle_axis"], false);
+        assert_eq!(t.policy.config["ent_coef"], 0.0);
+        for k in super::GAUSSIAN_KEYS {
+            assert!(t.policy.config.get(k).is_none(), "{k}");
+        }
+        // Nothing else differs from the default: with the default's values of those keys put
+        // back, the two configs are equal.
         let put_back = |to: &mut serde_json::Value, from: &serde_json::Value, k: &str| {
             let to = to.as_object_mut().unwrap();
             match from.get(k) {
@@ -174,14 +188,17 @@ mod tests {
         for k in ["continuous", "throttle_axis"] {
             put_back(&mut t.env.config, &d.env.config, k);
         }
-        for k in ["init_log_std", "ent_coef"] {
+        for k in super::GAUSSIAN_KEYS.into_iter().chain(["ent_coef"]) {
             put_back(&mut t.policy.config, &d.policy.config, k);
         }
         t.run.preset = d.run.preset.clone();
         assert_eq!(t, d);
-        // For the pixel baseline it is the driving preset.
-        let p = load("carracing", "ppo-pixels", &["run.preset=\"throttle\""], None);
+        // For the pixel baseline it is the driving preset; `throttle` is the driving preset.
+        let p = load("carracing", "ppo-pixels", &["run.preset=\"discrete\""], None);
         assert_eq!(p.env.config["continuous"], false);
+        let mut th = load("carracing", "ppo-latent", &["run.preset=\"throttle\""], None);
+        th.run.preset = d.run.preset.clone();
+        assert_eq!(th, d);
     }
 
     #[test]

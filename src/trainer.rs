@@ -3,8 +3,8 @@
 
 use crate::agent::{Agent, make_agent, training_envs};
 use crate::checkpoint::{
-    EpisodeLog, ReturnWindow, RngState, TRAINER_FORMAT, TrainerState, read_trainer_state, save_best, truncate_metrics,
-    write_checkpoint,
+    BestInfo, EpisodeLog, ReturnWindow, RngState, TRAINER_FORMAT, TrainerState, read_trainer_state, save_best,
+    truncate_metrics, write_checkpoint,
 };
 use crate::config::{EvalSection, ImaginationSection, RunConfig, RunSection, WorldModelTrainingSection};
 use crate::imagine::imagine;
@@ -457,7 +457,15 @@ impl<'r> Trainer<'r> {
         }
         if self.c.best_eval.is_none_or(|b| st.mean > b) {
             self.c.best_eval = Some(st.mean);
-            save_best(&self.agent, &self.dir)?;
+            let info = BestInfo {
+                iteration,
+                env_steps: self.c.env_steps,
+                frames: (self.c.env_steps + self.pretrain_steps) * self.frame_skip,
+                validation_mean: st.mean,
+                validation_episodes: self.eval.episodes,
+                validation_seed: self.eval.seed,
+            };
+            save_best(&self.agent, &self.dir, &info)?;
         }
         self.c.eval_time += eval_start.elapsed().as_secs_f64();
         metrics.insert("time/eval_s".into(), self.c.eval_time);

@@ -122,6 +122,34 @@ fn train_then_eval_writes_a_complete_run_directory() {
     ]);
     assert!(out.contains("3 episodes, return"), "{out}");
     assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+    // The run evaluated itself, so its agent is the best of those evaluations, with what it
+    // scored and when; eval reports that checkpoint, its training steps, and checks the
+    // range against every training episode of the run.
+    let best: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoints/best/best.json")).unwrap()).unwrap();
+    assert!([8, 16].contains(&best["iteration"].as_u64().unwrap()), "{best}");
+    assert_eq!(
+        best["env_steps"].as_u64().unwrap(),
+        best["iteration"].as_u64().unwrap() * 128
+    );
+    assert_eq!(
+        (best["validation_episodes"].as_u64(), best["validation_seed"].as_u64()),
+        (Some(2), Some(2_000_000))
+    );
+    let report = common::eval_report(&run);
+    assert_eq!(report["checkpoint"], "best", "{report}");
+    assert_eq!(report["trained_env_steps"], best["env_steps"]);
+    assert!(report["training_seeds_checked"].as_u64().unwrap() > 0, "{report}");
+    let first = wm_core::vec_env::episode_seed(0, 1, 0).to_string();
+    let o = wmrun()
+        .args(["eval", run.to_str().unwrap(), "--episodes", "1", "--seed", &first])
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "a best agent's eval checks the training seeds too"
+    );
     // Each evaluation during training recorded its first episode.
     for k in [8, 16] {
         let f = run.join("eval").join(format!("iter-{k:08}.gif"));
@@ -155,7 +183,15 @@ fn train_then_eval_writes_a_complete_run_directory() {
     ] {
         std::fs::rename(ckpt.join(new), ckpt.join(old)).unwrap();
     }
-    let again = run_ok(&["eval", run.to_str().unwrap(), "--episodes", "3"]);
+    let again = run_ok(&[
+        "eval",
+        run.to_str().unwrap(),
+        "--episodes",
+        "3",
+        "--checkpoint",
+        "latest",
+    ]);
+    assert_eq!(common::eval_report(&run)["checkpoint"], latest.as_str());
     // (The policy is `random`, so what this shows is that the old names load, not the scores.)
     assert!(again.contains("3 episodes, return"), "{again}");
 }

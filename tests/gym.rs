@@ -58,3 +58,93 @@ fn highway_grayscale_trains_through_ppo_latent_with_a_world_model() {
     assert_eq!(last["env_steps"], 64);
     assert!(last["policy/loss/value"].as_f64().unwrap().is_finite(), "{last}");
 }
+
+/// `wmrun eval RUN --env gym:CarRacing-v3`: a run trained on wmrun's carracing (64-pixel
+/// frames, an action repeat of 4, the `[steer, throttle]` head) drives Gymnasium's own
+/// CarRacing through the bridge, seeded (the same seeds give the same returns, other seeds
+/// others); a run of another env is refused, naming the option.
+#[test]
+fn a_carracing_run_drives_gymnasiums_carracing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    let train = |env: &str, name: &str, extra: &[&str]| {
+        let mut a = vec![
+            "train".to_string(),
+            "--env".into(),
+            env.into(),
+            "--policy".into(),
+            "random".into(),
+            "--set".into(),
+            "run.total_steps=16".into(),
+            "--set".into(),
+            "run.num_envs=1".into(),
+            "--set".into(),
+            "run.progress=false".into(),
+            "--set".into(),
+            format!("run.out_dir={out:?}"),
+            "--set".into(),
+            format!("run.name={name:?}"),
+        ];
+        for e in extra {
+            a.extend(["--set".to_string(), e.to_string()]);
+        }
+        run_ok(&a);
+        dir.path().join(name)
+    };
+    let car = train(
+        "carracing",
+        "car",
+        &[
+            "env.frame_size=64",
+            "env.frame_skip=4",
+            "env.max_steps=250",
+            "env.throttle_axis=true",
+        ],
+    );
+    let eval = |seed: &str, json: &str| {
+        let json = dir.path().join(json);
+        let stdout = run_ok(&[
+            "eval",
+            car.to_str().unwrap(),
+            "--env",
+            "gym:CarRacing-v3",
+            "--episodes",
+            "2",
+            "--max-steps",
+            "12",
+            "--seed",
+            seed,
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        assert!(stdout.contains("2 episodes, return"), "{stdout}");
+        let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        assert!(
+            r["env"]
+                .as_str()
+                .unwrap()
+                .starts_with("gym:CarRacing-v3 (as trained: 64 px, 4 frames"),
+            "{r}"
+        );
+        assert_eq!(r["lengths"], serde_json::json!([12, 12]), "{r}");
+        r["returns"].clone()
+    };
+    let a = eval("1000000", "a.json");
+    assert_eq!(a, eval("1000000", "b.json"), "the same seeds, the same returns");
+    assert_ne!(a, eval("1000005", "c.json"), "other seeds, other tracks");
+    let reach = train("reach", "reach", &[]);
+    let o = common::wmrun()
+        .args([
+            "eval",
+            reach.to_str().unwrap(),
+            "--env",
+            "gym:CarRacing-v3",
+            "--episodes",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--env") && err.contains("reach"), "{err}");
+}

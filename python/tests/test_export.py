@@ -85,7 +85,7 @@ def test_world_model_agent_chooses_the_rust_actions(tmp_path):
     out = train_and_export(
         tmp_path,
         [
-            "--env", "carracing", "--policy", "ppo-latent",
+            "--env", "carracing", "--policy", "ppo-latent", "--preset", "discrete",
             "--set", "pretrain.episodes=2", "--set", "pretrain.vae_epochs=1",
             "--set", "pretrain.rnn_epochs=1", "--set", "run.total_steps=512",
             "--set", "run.num_envs=2", "--set", "run.rollout_steps=128", "--set", "env.max_steps=60",

@@ -136,6 +136,12 @@ pub struct PpoConfig {
     pub normalize_inputs: bool,
     /// Initial log standard deviation of the Gaussian head. Default 0.
     pub init_log_std: f64,
+    /// The first policy's mean action, one value per element of a Box action space, in the
+    /// space's units (the squashed Gaussian's output bias starts at `atanh` of the value
+    /// scaled into `(-1, 1)`, kept within +-0.95 of the bounds). Empty (the default): the
+    /// middle of each bound. For instance `[0.0, 0.3]` on carracing's `[steer, throttle]`
+    /// starts a car that drives forward instead of one that brakes as often as it accelerates.
+    pub init_action: Vec<f64>,
     /// The head of a Box action space: `squashed_gaussian` (default) or `beta`.
     pub box_head: BoxHead,
     /// Widths of the fully connected hidden layers: the actor's and the critic's trunks for
@@ -176,6 +182,7 @@ impl PpoConfig {
             normalize_rewards: false,
             normalize_inputs: false,
             init_log_std: 0.0,
+            init_action: Vec::new(),
             box_head: BoxHead::SquashedGaussian,
             hidden: vec![64],
             activation: Activation::Relu,
@@ -219,6 +226,9 @@ impl PpoConfig {
         }
         if !self.init_log_std.is_finite() {
             return Err(Error::config("init_log_std", "must be finite"));
+        }
+        if let Some(v) = self.init_action.iter().find(|v| !v.is_finite()) {
+            return Err(Error::config("init_action", format!("values must be finite, got {v}")));
         }
         if self.update_epochs == 0 || self.num_minibatches == 0 {
             return Err(Error::config(

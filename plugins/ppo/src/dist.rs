@@ -250,6 +250,38 @@ impl Head {
         }
     }
 
+    /// The actor's output bias that makes `mean` (one value per element, in the action
+    /// space's units) the first policy's deterministic action: `atanh` of each squashed
+    /// element's value scaled into `(-1, 1)` (kept within +-0.95), the value itself for an
+    /// unbounded one. Only the squashed Gaussian head has one; the error names `init_action`.
+    pub fn initial_bias(&self, mean: &[f64]) -> Result<Vec<f32>> {
+        let Head::Gaussian { squash, .. } = self else {
+            return Err(Error::config(
+                "init_action",
+                "sets the mean of the squashed Gaussian head of a Box action space; \
+                 this policy has a Beta or a categorical head (leave init_action empty)",
+            ));
+        };
+        if mean.len() != squash.len() {
+            return Err(Error::config(
+                "init_action",
+                format!(
+                    "has {} values but the action space has {} elements",
+                    mean.len(),
+                    squash.len()
+                ),
+            ));
+        }
+        Ok(mean
+            .iter()
+            .zip(squash)
+            .map(|(&m, sq)| match sq {
+                Some((c, s)) => ((m as f32 - c) / s).clamp(-0.95, 0.95).atanh(),
+                None => m as f32,
+            })
+            .collect())
+    }
+
     /// Number of elements with a learned log standard deviation (0 for categoricals).
     pub fn std_dim(&self) -> usize {
         match self {

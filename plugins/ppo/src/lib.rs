@@ -213,6 +213,10 @@ impl Ppo {
                 Net::Cnn { trunk, actor, critic }
             }
         };
+        if !cfg.init_action.is_empty() {
+            let bias = head.initial_bias(&cfg.init_action)?;
+            params.fill("actor.out.bias", bias)?;
+        }
         let log_std = match head.std_dim() {
             0 => None,
             n => Some(params.constant("actor.log_std", &[n], cfg.init_log_std as f32)?),

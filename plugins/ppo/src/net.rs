@@ -51,6 +51,17 @@ impl Params {
         self.add(name, shape, vec![value; shape.iter().product()])
     }
 
+    /// Sets parameter `name` to `data` (of its shape), or an error naming a missing one.
+    pub fn fill(&mut self, name: &str, data: Vec<f32>) -> Result<()> {
+        let (_, var) = self
+            .vars
+            .iter()
+            .find(|(n, _)| n == name)
+            .ok_or_else(|| Error::other(format!("no parameter {name}")))?;
+        let t = Tensor::from_vec(data, var.shape(), &Device::Cpu).map_err(ce)?;
+        var.set(&t).map_err(ce)
+    }
+
     /// Number of scalar parameters.
     pub fn count(&self) -> usize {
         self.vars.iter().map(|(_, v)| v.elem_count()).sum()

@@ -317,6 +317,57 @@ fn act_is_seeded_and_in_space() {
     assert!(d1.actions.bitwise_eq(&d2.actions));
 }
 
+/// `init_action` makes the first policy's deterministic action the value asked for (the
+/// actor's output weights are small, so every input gives nearly that action); a wrong
+/// length, a non-finite value or a head without a mean bias is a config error naming the key.
+#[test]
+fn init_action_sets_the_first_deterministic_action() {
+    let space = Space::box_per_element(&[2], DType::F32, vec![-1.0, 0.0], vec![1.0, 2.0]);
+    let cfg = PpoConfig {
+        init_action: vec![0.0, 1.6],
+        ..PpoConfig::latent()
+    };
+    let mut p = Ppo::new(Kind::Latent, cfg.clone(), &ctx(vector(4), space.clone())).unwrap();
+    let x = Tensor::from_f32(&[3, 4], (0..12).map(|i| i as f32 / 10.0).collect()).unwrap();
+    let d = p.act(x.view(), ActMode::Deterministic).unwrap();
+    let a = d.actions.as_f32().unwrap();
+    for r in 0..3 {
+        assert!(a[2 * r].abs() < 0.05, "steer {}", a[2 * r]);
+        assert!((a[2 * r + 1] - 1.6).abs() < 0.05, "throttle {}", a[2 * r + 1]);
+    }
+    let mut plain = Ppo::new(Kind::Latent, PpoConfig::latent(), &ctx(vector(4), space.clone())).unwrap();
+    let b = plain.act(x.view(), ActMode::Deterministic).unwrap();
+    assert!(
+        (b.actions.as_f32().unwrap()[1] - 1.0).abs() < 0.05,
+        "the default starts in the middle"
+    );
+    for bad in [
+        PpoConfig {
+            init_action: vec![0.0],
+            ..cfg.clone()
+        },
+        PpoConfig {
+            init_action: vec![0.0, f64::NAN],
+            ..cfg.clone()
+        },
+        PpoConfig {
+            box_head: BoxHead::Beta,
+            ..cfg.clone()
+        },
+    ] {
+        let e = Ppo::new(Kind::Latent, bad, &ctx(vector(4), space.clone()))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("init_action"), "{e}");
+    }
+    let e = Ppo::new(Kind::Latent, cfg, &ctx(vector(4), Space::discrete(3)))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("init_action"), "{e}");
+}
+
 /// A rollout on a one-step bandit: reward = -(a - 0.5)^2 for a scalar action.
 fn bandit_rollout(p: &mut Ppo, seed: u64, t: usize, n: usize) -> TensorDict {
     let x = Tensor::from_f32(&[n, 1], vec![1.0; n]).unwrap();
