@@ -291,6 +291,34 @@ pub fn latest_checkpoint(run_dir: &Path) -> Result<PathBuf> {
     Ok(p)
 }
 
+/// The `--checkpoint` value of the run's agent (the default of `wmrun eval` and `export`).
+pub const AGENT: &str = "agent";
+
+/// The checkpoint a `--checkpoint` value names in `run_dir`: `agent` (the default: the run's
+/// agent, which is `best` when the run evaluated itself on its validation tracks during
+/// training, `eval.every`, and `latest` otherwise), `latest`, or a directory under
+/// `checkpoints/` (`best`, `iter-NNNNNNNN`).
+pub fn checkpoint_dir(run_dir: &Path, name: &str) -> Result<PathBuf> {
+    if name == AGENT {
+        let best = run_dir.join("checkpoints").join("best");
+        if crate::files::existing(&best, crate::files::POLICY).exists() {
+            return Ok(best);
+        }
+        return latest_checkpoint(run_dir);
+    }
+    if name == "latest" {
+        return latest_checkpoint(run_dir);
+    }
+    let p = run_dir.join("checkpoints").join(name);
+    if !crate::files::existing(&p, crate::files::POLICY).exists() {
+        return Err(Error::config(
+            "--checkpoint",
+            format!("{} holds no checkpoint ({})", p.display(), crate::files::POLICY),
+        ));
+    }
+    Ok(p)
+}
+
 /// Makes `ckpt` the latest checkpoint (an atomic rename of the `latest` pointer), then
 /// removes the older ones. Until the pointer moves, the previous checkpoint stays the
 /// latest, so a crash while writing never leaves a mix of two checkpoints.

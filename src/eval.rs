@@ -6,7 +6,9 @@
 //!
 //! **Seeds.** Episode `i` is seeded `seed + i`, whatever the number of envs or threads (each
 //! env of the vector plays episodes `j, j + E, j + 2E, ...` from its own list of seeds), so
-//! the same seed range gives the same report. The default range starts at 1,000,000.
+//! the same seed range gives the same report (the agent acts on batches of at least
+//! [`BATCH_ROWS`] rows, so that the rounding of its nets does not depend on how many envs
+//! play). The default range starts at 1,000,000.
 //! Training episodes are seeded by [`wm_core::vec_env::episode_seed`] (a SplitMix64 hash of
 //! the run seed, the env index and the episode index, spread over all 2^64 values), and
 //! pretraining's first episodes by `(run.seed ^ 0x70726574) + i`; before it runs, eval
@@ -294,10 +296,10 @@ pub fn agent_of(
     Ok((envs_config, config, spec, agent))
 }
 
-/// Evaluates the agent of `run_dir` ([`crate::export::checkpoint_dir`]'s `agent`: the best
+/// Evaluates the agent of `run_dir` ([`crate::checkpoint::checkpoint_dir`]'s `agent`: the best
 /// of its validation evaluations, else its latest checkpoint).
 pub fn eval(registry: &Registry, run_dir: &Path, opts: &EvalOptions) -> Result<EvalReport> {
-    let ckpt = crate::export::checkpoint_dir(run_dir, crate::export::AGENT)?;
+    let ckpt = crate::checkpoint::checkpoint_dir(run_dir, crate::checkpoint::AGENT)?;
     eval_checkpoint(registry, run_dir, &ckpt, opts)
 }
 
@@ -368,6 +370,46 @@ pub fn play(
     play_envs(envs, agent, opts)
 }
 
+/// The fewest rows of a batch the agent acts on in an evaluation. candle's matrix products
+/// round a row differently in batches of different sizes, and a deterministic policy that
+/// drives a chaotic car turns that last bit into another lap; so an evaluation of fewer envs
+/// pads the agent's batch to this many rows (copies of the first), and an episode's return is
+/// the same whether 1 env or 20 play it (the default for 20 episodes or more is 20 envs).
+pub const BATCH_ROWS: usize = 20;
+
+/// The `n` envs' actions for observations `obs` (`[n, ...]`), the agent acting on a batch of
+/// `width` rows (`obs` then copies of its first row), with the world model's `state` of
+/// `width` rows stepped; returns the first `n` actions.
+fn act_padded(
+    agent: &mut Agent,
+    obs: &Tensor,
+    state: &mut Option<Tensor>,
+    width: usize,
+    mode: ActMode,
+    spec: &EnvSpec,
+) -> Result<Tensor> {
+    let n = obs.shape().first().copied().unwrap_or(0);
+    let obs = rows_of(obs, (0..width).map(|i| if i < n { i } else { 0 }))?;
+    let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
+    let out = agent.policy.act(x.view(), mode)?;
+    check_act(&out, width, &spec.action_space)?;
+    if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, state, &z) {
+        *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
+    }
+    rows_of(&out.actions, 0..n)
+}
+
+/// The rows `rows` of `t` (`[B, ...]`), in that order; `t` itself when they are all of it.
+fn rows_of(t: &Tensor, rows: impl Iterator<Item = usize> + Clone) -> Result<Tensor> {
+    let b = t.shape().first().copied().unwrap_or(0);
+    if rows.clone().eq(0..b) {
+        return Ok(t.clone());
+    }
+    let v = t.view();
+    let views = rows.map(|i| v.row(i)).collect::<Result<Vec<_>>>()?;
+    Tensor::stack(&views)
+}
+
 /// How many envs an evaluation steps together.
 fn env_count(opts: &EvalOptions) -> usize {
     match opts.num_envs {
@@ -405,8 +447,9 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
         .collect();
     let mut venv = VecEnv::new(wrapped, threads)?;
     venv.reset(None)?;
+    let width = n.max(BATCH_ROWS);
     let mut state = match &mut agent.world_model {
-        Some(wm) => Some(wm.initial_state(n)?),
+        Some(wm) => Some(wm.initial_state(width)?),
         None => None,
     };
     let mut returns = vec![f64::NAN; opts.episodes];
@@ -431,8 +474,6 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
         if recording && done_count[0] == 0 {
             frames.push(venv.render(0)?);
         }
-        let obs = venv.observations().clone();
-        let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
         let mode = if opts.stochastic {
             rng_seed = rng_seed
                 .wrapping_mul(6364136223846793005)
@@ -441,12 +482,8 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
         } else {
             ActMode::Deterministic
         };
-        let out = agent.policy.act(x.view(), mode)?;
-        check_act(&out, n, &spec.action_space)?;
-        if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
-            *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
-        }
-        let step = venv.step(out.actions.view())?;
+        let actions = act_padded(agent, venv.observations(), &mut state, width, mode, &spec)?;
+        let step = venv.step(actions.view())?;
         let done_rows: Vec<usize> = (0..n).filter(|&i| step.done(i)).collect();
         for ep in venv.drain_episodes() {
             let j = ep.env_index;
@@ -463,7 +500,7 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
         if let (Some(wm), Some(s)) = (&mut agent.world_model, &mut state)
             && !done_rows.is_empty()
         {
-            let fresh = wm.initial_state(n)?;
+            let fresh = wm.initial_state(width)?;
             reset_rows(s, &fresh, &done_rows)?;
         }
     }
@@ -516,6 +553,55 @@ mod tests {
         assert_eq!(one.0.len(), 7);
         let other = run(&mut agent, 3, 2, 900);
         assert_ne!(one.0, other.0);
+    }
+
+    /// An env's action does not depend on how many envs the agent acts for (a VAE over
+    /// carracing frames and the default's `[z, h]` policy, whose matrix products round a row
+    /// differently in a batch of 1 and of 4): the first env's action and world-model state
+    /// are the same, bit for bit, alone and beside three others, and so is an episode.
+    #[test]
+    fn an_envs_action_does_not_depend_on_the_batch() {
+        let registry = Registry::builtin();
+        let o = Overrides {
+            env: Some("carracing".into()),
+            policy: Some("ppo-latent".into()),
+            sets: vec!["env.max_steps=30".into()],
+            ..Default::default()
+        };
+        let mut cfg = RunConfig::from_toml_str("", &o).unwrap();
+        let envs_cfg = cfg.clone();
+        let mut envs = make_envs(&registry, &mut cfg, 4).unwrap();
+        let spec = envs[0].spec();
+        let mut agent = make_agent(&registry, &mut cfg, &spec).unwrap();
+        let frames: Vec<Tensor> = envs
+            .iter_mut()
+            .enumerate()
+            .map(|(i, e)| wm_core::EnvExt::reset_owned(e.as_mut(), Some(7 + i as u64)).unwrap().0)
+            .collect();
+        let four = Tensor::stack(&frames.iter().map(|f| f.view()).collect::<Vec<_>>()).unwrap();
+        let one = rows_of(&four, 0..1).unwrap();
+        let act = |agent: &mut Agent, obs: &Tensor| {
+            let mut state = Some(agent.world_model.as_mut().unwrap().initial_state(BATCH_ROWS).unwrap());
+            let a = act_padded(agent, obs, &mut state, BATCH_ROWS, ActMode::Deterministic, &spec).unwrap();
+            let s = state.unwrap();
+            (rows_of(&a, 0..1).unwrap(), rows_of(&s, 0..1).unwrap())
+        };
+        let (a1, s1) = act(&mut agent, &one);
+        let (a4, s4) = act(&mut agent, &four);
+        assert!(a1.bitwise_eq(&a4), "{:?} against {:?}", a1.as_f32(), a4.as_f32());
+        assert!(s1.bitwise_eq(&s4), "the world model's state differs");
+        let mut run = |n: usize| {
+            let opts = EvalOptions {
+                episodes: 4,
+                num_envs: n,
+                threads: 1,
+                progress: false,
+                ..Default::default()
+            };
+            let (r, _) = play(&registry, &envs_cfg, &mut agent, &opts).unwrap();
+            r.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(run(1), run(4));
     }
 
     /// A range that holds a training episode's seed is refused, naming the seed.

@@ -18,7 +18,7 @@ use crate::agent::{Agent, make_envs};
 use crate::config::RunConfig;
 use crate::registry::Registry;
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use wm_core::{ActMode, DType, Error, Result, Tensor, VecEnv};
 
 /// The `format` of `agent.json`.
@@ -276,32 +276,4 @@ fn trace_bytes(tensors: &[(&str, &Tensor)]) -> Result<Vec<u8>> {
         .collect::<Result<Vec<_>>>()?;
     let meta = std::collections::HashMap::from([("format".to_string(), "wmrun-trace-v1".to_string())]);
     safetensors::tensor::serialize(views, Some(meta)).map_err(|e| Error::other(e.to_string()))
-}
-
-/// The `--checkpoint` value of the run's agent (the default of `wmrun eval` and `export`).
-pub const AGENT: &str = "agent";
-
-/// The checkpoint a `--checkpoint` value names in `run_dir`: `agent` (the default: the run's
-/// agent, which is `best` when the run evaluated itself on its validation tracks during
-/// training, `eval.every`, and `latest` otherwise), `latest`, or a directory under
-/// `checkpoints/` (`best`, `iter-NNNNNNNN`).
-pub fn checkpoint_dir(run_dir: &Path, name: &str) -> Result<PathBuf> {
-    if name == AGENT {
-        let best = run_dir.join("checkpoints").join("best");
-        if crate::files::existing(&best, crate::files::POLICY).exists() {
-            return Ok(best);
-        }
-        return crate::checkpoint::latest_checkpoint(run_dir);
-    }
-    if name == "latest" {
-        return crate::checkpoint::latest_checkpoint(run_dir);
-    }
-    let p = run_dir.join("checkpoints").join(name);
-    if !crate::files::existing(&p, crate::files::POLICY).exists() {
-        return Err(Error::config(
-            "--checkpoint",
-            format!("{} holds no checkpoint ({})", p.display(), crate::files::POLICY),
-        ));
-    }
-    Ok(p)
 }

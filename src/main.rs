@@ -369,7 +369,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 env: a.env.clone(),
             };
             let start = std::time::Instant::now();
-            let ckpt = wmrun::export::checkpoint_dir(&a.run, &a.checkpoint)?;
+            let ckpt = wmrun::checkpoint::checkpoint_dir(&a.run, &a.checkpoint)?;
             let r = wmrun::eval::eval_checkpoint(&registry()?, &a.run, &ckpt, &opts)?;
             println!("{} [{:.1} s]", r.summary(), start.elapsed().as_secs_f64());
             let json = a.json.clone().unwrap_or_else(|| a.run.join("eval.json"));
@@ -411,7 +411,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Some(Command::Serve(a)) => wmrun::serve::serve(&registry()?, a),
         Some(Command::Worker(a)) => wmrun::workers::worker(&registry()?, a),
         Some(Command::Export(a)) => {
-            let ckpt = wmrun::export::checkpoint_dir(&a.run, &a.checkpoint)?;
+            let ckpt = wmrun::checkpoint::checkpoint_dir(&a.run, &a.checkpoint)?;
             let opts = wmrun::export::ExportOptions {
                 trace_steps: a.trace_steps,
                 trace_seed: a.trace_seed,
@@ -628,7 +628,7 @@ fn train(registry: &Registry, a: TrainArgs) -> Result<ExitCode> {
         "run directory: {} (config.toml, metrics.jsonl, curve.svg, tensorboard/, checkpoints/)",
         s.dir.display()
     );
-    let agent = wmrun::export::checkpoint_dir(&s.dir, wmrun::export::AGENT)?;
+    let agent = wmrun::checkpoint::checkpoint_dir(&s.dir, wmrun::checkpoint::AGENT)?;
     match wmrun::checkpoint::best_info(&agent) {
         Some(b) => println!(
             "the run's agent: {} (the best of its validation evaluations: {:.1} on {} tracks at iteration {}, {} frames); \
