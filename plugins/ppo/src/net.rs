@@ -275,8 +275,11 @@ impl Adam {
         }
         let norm = sq.sqrt();
         if !norm.is_finite() {
-            return Err(Error::InvalidValue(format!(
-                "the policy's gradient norm is {norm} (NaN or infinite inputs or rewards?); the update was skipped"
+            return Err(Error::other(format!(
+                "PPO diverged: the policy's gradient norm is {norm}, so the update was not applied (the \
+                 inputs and rewards it learns from are checked finite before this; look for a jump of \
+                 policy/approx_kl in metrics.jsonl). Train again with a lower policy.learning_rate or \
+                 with policy.target_kl set (e.g. 0.03); the run's checkpoints up to here are kept"
             )));
         }
         let scale = if norm > clip { (clip / norm) as f32 } else { 1.0 };
