@@ -81,11 +81,14 @@ def headers(path):
         return f.metadata(), list(f.keys())
 
 
-def test_world_model_agent_chooses_the_rust_actions(tmp_path):
+# `z_h` steps the LSTM for the features, `z_h_prev` reads the state before the step.
+@pytest.mark.parametrize("features", ["z_h", "z_h_prev"])
+def test_world_model_agent_chooses_the_rust_actions(tmp_path, features):
     out = train_and_export(
         tmp_path,
         [
             "--env", "carracing", "--policy", "ppo-latent", "--preset", "discrete",
+            "--set", f'world_model.features="{features}"',
             "--set", "pretrain.episodes=2", "--set", "pretrain.vae_epochs=1",
             "--set", "pretrain.rnn_epochs=1", "--set", "run.total_steps=512",
             "--set", "run.num_envs=2", "--set", "run.rollout_steps=128", "--set", "env.max_steps=60",
@@ -101,6 +104,7 @@ def test_world_model_agent_chooses_the_rust_actions(tmp_path):
     # Weights only: no critic, no optimiser state, no fake metadata tensors.
     assert not any(k.startswith(("critic", "adam", "meta")) for k in keys), keys
     meta, keys = headers(out / "world_model.safetensors")
+    assert json.loads(meta["architecture"])["features"] == features
     assert meta["plugin"] == "vae-mdnrnn" and not any("dec" in k or "opt" in k for k in keys), keys
 
     chosen, wanted = replay(out)

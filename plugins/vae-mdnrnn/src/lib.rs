@@ -26,7 +26,11 @@
 //!   **mixture mean** `Σ_k π_k μ_k` of the prediction from `h'_t`;
 //! - `"z_h"` (World Models' controller input): `[z_t, h'_t]` (`latent_dim + hidden`), the
 //!   memory that carries the car's motion, which one frame's `z` cannot;
-//! - `"z_h_zhat"`: `[z_t, h'_t, ẑ_{t+1}]`.
+//! - `"z_h_zhat"`: `[z_t, h'_t, ẑ_{t+1}]`;
+//! - `"z_h_prev"` (World Models' exact loop): `[z_t, h_t]`, `h_t` the hidden state **in**
+//!   the state at `t`, before the LSTM has seen `z_t` (it has seen every frame and action up
+//!   to `z_{t-1}, a_{t-1}`; zeros at an episode's start). `features` does not step the LSTM,
+//!   so a step of the env costs one LSTM step (`predict`), not two.
 //!
 //! Every parameter is drawn from a generator seeded by the run's seed, so the same seed
 //! gives the same model; checkpoints are safetensors files holding the weights and both
@@ -77,7 +81,8 @@ pub struct Config {
     /// Default `"fast"`.
     pub kernels: Backend,
     /// What the policy sees (module docs): `"z_zhat"` (the paper's `[z, ẑ]`), `"z_h"`
-    /// (`[z, h]`) or `"z_h_zhat"`. Default `"z_zhat"`.
+    /// (`[z, h']`), `"z_h_zhat"` or `"z_h_prev"` (`[z, h]`, one LSTM step per env step).
+    /// Default `"z_zhat"`.
     pub features: Features,
 }
 
@@ -87,10 +92,12 @@ pub struct Config {
 pub enum Features {
     /// `[z_t, ẑ_{t+1}]`, the paper's.
     ZZhat,
-    /// `[z_t, h_t]`, World Models'.
+    /// `[z_t, h'_t]`, World Models' controller input after a step on `[z_t, a_prev]`.
     ZH,
-    /// `[z_t, h_t, ẑ_{t+1}]`.
+    /// `[z_t, h'_t, ẑ_{t+1}]`.
     ZHZhat,
+    /// `[z_t, h_t]`, `h_t` the state's hidden part before `z_t` (no LSTM step).
+    ZHPrev,
 }
 
 impl Features {
@@ -98,7 +105,7 @@ impl Features {
     pub fn dim(self, latent: usize, hidden: usize) -> usize {
         match self {
             Features::ZZhat => 2 * latent,
-            Features::ZH => latent + hidden,
+            Features::ZH | Features::ZHPrev => latent + hidden,
             Features::ZHZhat => 2 * latent + hidden,
         }
     }
@@ -487,8 +494,17 @@ impl WorldModel for VaeMdnRnn {
     fn features(&mut self, z: TensorView<'_>, state: TensorView<'_>) -> Result<Tensor> {
         let (h, c, a_prev) = self.split_state(state)?;
         let zc = self.latents(z)?;
-        let x = CTensor::cat(&[&zc, &a_prev], 1).map_err(ce)?;
-        let (h2, _) = self.lstm.step(&x, &h, &c)?;
+        if zc.dim(0).map_err(ce)? != h.dim(0).map_err(ce)? {
+            return Err(Error::Shape("state and latents must have the same batch size".into()));
+        }
+        // `z_h_prev` reads the memory as it stands; the others step it on `[z_t, a_prev]`.
+        let h2 = match self.cfg.features {
+            Features::ZHPrev => h,
+            _ => {
+                let x = CTensor::cat(&[&zc, &a_prev], 1).map_err(ce)?;
+                self.lstm.step(&x, &h, &c)?.0
+            }
+        };
         let zhat = || -> Result<CTensor> {
             let out = self.head.forward(&h2)?;
             let pi = out.log_pi.exp().map_err(ce)?.unsqueeze(2).map_err(ce)?;
@@ -496,7 +512,7 @@ impl WorldModel for VaeMdnRnn {
         };
         let f = match self.cfg.features {
             Features::ZZhat => CTensor::cat(&[&zc, &zhat()?], 1),
-            Features::ZH => CTensor::cat(&[&zc, &h2], 1),
+            Features::ZH | Features::ZHPrev => CTensor::cat(&[&zc, &h2], 1),
             Features::ZHZhat => CTensor::cat(&[&zc, &h2, &zhat()?], 1),
         };
         to_core(&f.map_err(ce)?)

@@ -503,16 +503,23 @@ fn frames_convert_exactly_as_candle_ops_do() {
 
 /// Every `features` choice: its width, `[z, ...]` first, the `h` part is the hidden state
 /// `predict` reaches on `[z_t, a_prev]` (the memory the policy sees), the `ẑ` part is the
-/// paper's; and the choice changes no parameter, so one checkpoint serves all three.
+/// paper's, `z_h_prev`'s `h` is the state's own; and the choice changes no parameter, so
+/// one checkpoint serves all four.
 #[test]
 fn feature_choices_share_the_model_and_agree() {
     let space = Space::uniform_box(&[2], DType::F32, -1.0, 1.0);
     let mk = |f: Features| VaeMdnRnn::new(Config { features: f, ..small() }, &ctx(space.clone())).unwrap();
-    let (mut a, mut b, mut c) = (mk(Features::ZZhat), mk(Features::ZH), mk(Features::ZHZhat));
+    let (mut a, mut b, mut c, mut d) = (
+        mk(Features::ZZhat),
+        mk(Features::ZH),
+        mk(Features::ZHZhat),
+        mk(Features::ZHPrev),
+    );
     let (l, h) = (8, 32);
     assert_eq!(a.spec().feature_dim, 2 * l);
     assert_eq!(b.spec().feature_dim, l + h);
     assert_eq!(c.spec().feature_dim, 2 * l + h);
+    assert_eq!(d.spec().feature_dim, l + h);
     let frames = Tensor::from_u8(&[2, 64, 64, 3], disc_frames(2, 0)).unwrap();
     let z = a.encode(frames.view()).unwrap();
     // A state one step into an episode, with a previous action.
@@ -522,13 +529,16 @@ fn feature_choices_share_the_model_and_agree() {
     let fa = a.features(z.view(), s1.view()).unwrap();
     let fb = b.features(z.view(), s1.view()).unwrap();
     let fc = c.features(z.view(), s1.view()).unwrap();
+    let fd = d.features(z.view(), s1.view()).unwrap();
     let expect_h = a.predict(s1.view(), z.view(), act.view()).unwrap().state;
-    let (fa, fb, fc, zv, sh) = (
+    let (fa, fb, fc, fd, zv, sh, s1v) = (
         fa.as_f32().unwrap(),
         fb.as_f32().unwrap(),
         fc.as_f32().unwrap(),
+        fd.as_f32().unwrap(),
         z.as_f32().unwrap(),
         expect_h.as_f32().unwrap(),
+        s1.as_f32().unwrap(),
     );
     let width = 2 * h + 2;
     for r in 0..2 {
@@ -544,5 +554,10 @@ fn feature_choices_share_the_model_and_agree() {
         for k in 0..h {
             assert!((rb[l + k] - sh[r * width + k]).abs() < 1e-5, "h[{k}]");
         }
+        // `z_h_prev`: z, then the state's own h, bit for bit (the LSTM is not stepped).
+        let rd = &fd[r * (l + h)..][..l + h];
+        assert_eq!(&rd[..l], &zv[r * l..][..l]);
+        assert_eq!(&rd[l..], &s1v[r * width..][..h]);
+        assert_ne!(&rd[l..], &rb[l..], "h and h' differ after a step");
     }
 }

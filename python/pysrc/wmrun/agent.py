@@ -126,8 +126,10 @@ class _WorldModel:
 
     def features(self, z, state):
         h, c, a_prev = self._split(state)
-        h2, _ = self._lstm(np.concatenate([z, a_prev], axis=1), h, c)
         kind = self.arch["features"]
+        if kind == "z_h_prev":
+            return np.concatenate([z, h], axis=1)
+        h2, _ = self._lstm(np.concatenate([z, a_prev], axis=1), h, c)
         parts = {"z_zhat": [z, None], "z_h": [z, h2], "z_h_zhat": [z, h2, None]}[kind]
         return np.concatenate([p if p is not None else self._zhat(h2) for p in parts], axis=1)
 
