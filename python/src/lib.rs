@@ -15,6 +15,7 @@
 //! Python steps every env, with the GIL released.
 
 #![warn(missing_docs)]
+#![forbid(unsafe_code)]
 
 use numpy::{Element, PyArray1, PyArrayDyn, PyArrayMethods};
 use pyo3::exceptions::{PyNotImplementedError, PyRuntimeError, PyValueError};
