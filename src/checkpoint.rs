@@ -320,19 +320,35 @@ pub fn checkpoint_dir(run_dir: &Path, name: &str) -> Result<PathBuf> {
 }
 
 /// Makes `ckpt` the latest checkpoint (an atomic rename of the `latest` pointer), then
-/// removes the older ones. Until the pointer moves, the previous checkpoint stays the
+/// removes the older ones beyond the `keep` newest (0 keeps all) and any newer one (a
+/// write a crash left behind). Until the pointer moves, the previous checkpoint stays the
 /// latest, so a crash while writing never leaves a mix of two checkpoints.
-pub(crate) fn commit_checkpoint(run_dir: &Path, ckpt: &Path) -> Result<()> {
+pub(crate) fn commit_checkpoint(run_dir: &Path, ckpt: &Path, keep: usize) -> Result<()> {
     let root = run_dir.join("checkpoints");
     let name = ckpt.file_name().unwrap_or_default().to_string_lossy().into_owned();
     wm_core::write_atomic(&root.join("latest"), name.as_bytes())?;
+    let mut older = Vec::new();
     if let Ok(entries) = std::fs::read_dir(&root) {
         for e in entries.flatten() {
             let n = e.file_name().to_string_lossy().into_owned();
-            if n.starts_with("iter-") && n != name {
+            if !n.starts_with("iter-") || n == name {
+                continue;
+            }
+            // The names are zero-padded, so they sort as their iterations do.
+            if n > name {
                 let _ = std::fs::remove_dir_all(e.path());
+            } else {
+                older.push(n);
             }
         }
+    }
+    older.sort();
+    let remove = match keep {
+        0 => 0,
+        k => older.len().saturating_sub(k - 1),
+    };
+    for n in &older[..remove] {
+        let _ = std::fs::remove_dir_all(root.join(n));
     }
     Ok(())
 }
@@ -387,12 +403,12 @@ pub(crate) fn truncate_metrics(path: &Path, iteration: u64) -> Result<()> {
 /// Writes checkpoint `checkpoints/iter-N` of the run in `dir`: the agent, then `st` as
 /// `trainer.json` (refused if it holds a value JSON cannot), then makes it the latest,
 /// removing older checkpoints only once it is complete.
-pub(crate) fn write_checkpoint(dir: &Path, agent: &Agent, st: &TrainerState) -> Result<()> {
+pub(crate) fn write_checkpoint(dir: &Path, agent: &Agent, st: &TrainerState, keep: usize) -> Result<()> {
     st.check_finite()?;
     let ckpt = dir.join("checkpoints").join(format!("iter-{:08}", st.iteration));
     agent.save(&ckpt)?;
     wm_core::write_atomic(&ckpt.join("trainer.json"), serde_json::to_string(st)?.as_bytes())?;
-    commit_checkpoint(dir, &ckpt)
+    commit_checkpoint(dir, &ckpt, keep)
 }
 
 /// What `checkpoints/best/best.json` says of the best agent: when it was kept and what it
@@ -507,5 +523,43 @@ mod tests {
                 .is_ok()
         });
         assert!(t.refused > 1_000, "{t}");
+    }
+
+    /// `run.keep_checkpoints`: the newest N (0: all) of the periodic checkpoints stay, the
+    /// pointer names the one just written, and `best` and newer leftovers are not kept
+    /// by mistake.
+    #[test]
+    fn commits_keep_the_newest_checkpoints() {
+        let dir = std::env::temp_dir().join(format!("wmrun-keep-{}", std::process::id()));
+        let root = dir.join("checkpoints");
+        let kept = |keep: usize, upto: u64| {
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(root.join("best")).unwrap();
+            // A leftover of a crashed write, newer than anything committed here.
+            std::fs::create_dir_all(root.join("iter-00000090")).unwrap();
+            for it in (10..=upto).step_by(10) {
+                let ckpt = root.join(format!("iter-{it:08}"));
+                std::fs::create_dir_all(&ckpt).unwrap();
+                commit_checkpoint(&dir, &ckpt, keep).unwrap();
+                let latest = std::fs::read_to_string(root.join("latest")).unwrap();
+                assert_eq!(latest, format!("iter-{it:08}"));
+            }
+            let mut names: Vec<String> = std::fs::read_dir(&root)
+                .unwrap()
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n != "latest")
+                .collect();
+            names.sort();
+            names
+        };
+        assert_eq!(kept(1, 50), ["best", "iter-00000050"]);
+        assert_eq!(kept(2, 50), ["best", "iter-00000040", "iter-00000050"]);
+        assert_eq!(kept(3, 20), ["best", "iter-00000010", "iter-00000020"]);
+        let all: Vec<String> = std::iter::once("best".to_string())
+            .chain((10..=50).step_by(10).map(|i| format!("iter-{i:08}")))
+            .collect();
+        assert_eq!(kept(0, 50), all);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -45,6 +45,10 @@ pub struct RunSection {
     pub rollout_steps: usize,
     /// Save checkpoints every this many iterations (and always at the end). Default 10.
     pub checkpoint_every: usize,
+    /// Periodic checkpoints (`checkpoints/iter-N`) kept on disk, the newest ones; 0 keeps
+    /// them all (to evaluate any point of a run afterwards: `wmrun eval RUN --checkpoint
+    /// iter-N`). `checkpoints/best` is kept apart. Default 1 (the latest only).
+    pub keep_checkpoints: usize,
     /// Episodes averaged in the reported mean return. Default 100.
     pub return_window: usize,
     /// Show a progress bar (turned off automatically when stderr is not a terminal). Default true.
@@ -270,6 +274,7 @@ impl Default for RunSection {
             total_steps: 20_000,
             rollout_steps: 128,
             checkpoint_every: 10,
+            keep_checkpoints: 1,
             return_window: 100,
             progress: true,
             presets: true,

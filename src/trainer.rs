@@ -496,7 +496,7 @@ impl<'r> Trainer<'r> {
             best_eval: self.c.best_eval,
             eval_time_s: self.c.eval_time,
         };
-        write_checkpoint(&self.dir, &self.agent, &st)
+        write_checkpoint(&self.dir, &self.agent, &st, self.run.keep_checkpoints)
     }
 
     /// Closes the envs, tells the workers the run is over, and reports.
