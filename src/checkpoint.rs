@@ -435,18 +435,24 @@ pub const BEST_INFO: &str = "best.json";
 /// Saves `agent` as `<run>/checkpoints/best` with `info`, replacing the previous best only
 /// once the new one is complete.
 pub(crate) fn save_best(agent: &Agent, dir: &Path, info: &BestInfo) -> Result<()> {
+    save_evaluated(agent, dir, "best", info)
+}
+
+/// Writes an evaluated agent with what it scored as `checkpoints/<name>` (with `best.json`),
+/// replacing any earlier one of that name only once the new one is complete.
+pub(crate) fn save_evaluated(agent: &Agent, dir: &Path, name: &str, info: &BestInfo) -> Result<()> {
     let root = dir.join("checkpoints");
-    let tmp = root.join("best.tmp");
+    let tmp = root.join(format!("{name}.tmp"));
     let _ = std::fs::remove_dir_all(&tmp);
     agent.save(&tmp)?;
     wm_core::write_atomic(&tmp.join(BEST_INFO), serde_json::to_string_pretty(info)?.as_bytes())?;
-    let best = root.join("best");
-    let old = root.join("best.old");
+    let dest = root.join(name);
+    let old = root.join(format!("{name}.old"));
     let _ = std::fs::remove_dir_all(&old);
-    if best.exists() {
-        std::fs::rename(&best, &old).map_err(|e| Error::Io(format!("cannot replace {}: {e}", best.display())))?;
+    if dest.exists() {
+        std::fs::rename(&dest, &old).map_err(|e| Error::Io(format!("cannot replace {}: {e}", dest.display())))?;
     }
-    std::fs::rename(&tmp, &best).map_err(|e| Error::Io(format!("cannot write {}: {e}", best.display())))?;
+    std::fs::rename(&tmp, &dest).map_err(|e| Error::Io(format!("cannot write {}: {e}", dest.display())))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
 }

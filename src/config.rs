@@ -211,6 +211,10 @@ pub struct EvalSection {
     /// its image dashboard), to watch the agent improve (the env must render). Default false
     /// (the carracing presets set it).
     pub record: bool,
+    /// Keep every evaluated agent, not only the best, as `checkpoints/eval-NNNNNNNN` (with
+    /// `best.json`: what it scored), so that other rules of choosing the run's agent can be
+    /// tested afterwards (`wmrun eval RUN --checkpoint eval-NNNNNNNN`). Default false.
+    pub keep: bool,
 }
 
 impl Default for EvalSection {
@@ -220,6 +224,7 @@ impl Default for EvalSection {
             episodes: 20,
             seed: 2_000_000,
             record: false,
+            keep: false,
         }
     }
 }

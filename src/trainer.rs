@@ -4,7 +4,7 @@
 use crate::agent::{Agent, make_agent, training_envs};
 use crate::checkpoint::{
     BestInfo, EpisodeLog, ReturnWindow, RngState, TRAINER_FORMAT, TrainerState, read_trainer_state, save_best,
-    truncate_metrics, write_checkpoint,
+    save_evaluated, truncate_metrics, write_checkpoint,
 };
 use crate::config::{EvalSection, ImaginationSection, RunConfig, RunSection, WorldModelTrainingSection};
 use crate::imagine::imagine;
@@ -455,16 +455,19 @@ impl<'r> Trainer<'r> {
         if let Some(share) = st.share_at_threshold {
             metrics.insert("eval/share_at_threshold".into(), share);
         }
+        let info = BestInfo {
+            iteration,
+            env_steps: self.c.env_steps,
+            frames: (self.c.env_steps + self.pretrain_steps) * self.frame_skip,
+            validation_mean: st.mean,
+            validation_episodes: self.eval.episodes,
+            validation_seed: self.eval.seed,
+        };
+        if self.eval.keep {
+            save_evaluated(&self.agent, &self.dir, &format!("eval-{iteration:08}"), &info)?;
+        }
         if self.c.best_eval.is_none_or(|b| st.mean > b) {
             self.c.best_eval = Some(st.mean);
-            let info = BestInfo {
-                iteration,
-                env_steps: self.c.env_steps,
-                frames: (self.c.env_steps + self.pretrain_steps) * self.frame_skip,
-                validation_mean: st.mean,
-                validation_episodes: self.eval.episodes,
-                validation_seed: self.eval.seed,
-            };
             save_best(&self.agent, &self.dir, &info)?;
         }
         self.c.eval_time += eval_start.elapsed().as_secs_f64();

@@ -992,3 +992,78 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
         "{err}"
     );
 }
+
+/// `eval.keep` keeps every evaluated agent as `checkpoints/eval-N`, with what it scored,
+/// and `run.keep_checkpoints = 0` every periodic checkpoint: each kept agent, evaluated
+/// afterwards on the validation tracks, scores what it scored during the run, to the bit.
+#[test]
+fn kept_evaluations_and_checkpoints_can_be_evaluated_afterwards() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = format!("run.out_dir={:?}", dir.path().to_str().unwrap());
+    let mut args = vec!["--env", "reach", "--policy", "ppo-latent"];
+    for s in [
+        "run.total_steps=1536",
+        "run.num_envs=2",
+        "run.rollout_steps=64",
+        "run.name=\"k\"",
+        "run.progress=false",
+        "run.checkpoint_every=3",
+        "run.keep_checkpoints=0",
+        "eval.every=4",
+        "eval.episodes=3",
+        "eval.keep=true",
+        out_dir.as_str(),
+    ] {
+        args.extend(["--set", s]);
+    }
+    run_ok(&args);
+    let run = dir.path().join("k");
+    let validation: Vec<(u64, f64)> = metrics_without_timing(&run)
+        .iter()
+        .filter_map(|m| Some((m["iteration"].as_u64()?, m.get("eval/return_mean")?.as_f64()?)))
+        .collect();
+    assert_eq!(
+        validation.iter().map(|v| v.0).collect::<Vec<_>>(),
+        [4, 8, 12],
+        "{validation:?}"
+    );
+    let distinct: std::collections::BTreeSet<u64> = validation.iter().map(|v| v.1.to_bits()).collect();
+    assert!(
+        distinct.len() > 1,
+        "the agent should change between evaluations: {validation:?}"
+    );
+    let ckpts = run.join("checkpoints");
+    for (it, mean) in &validation {
+        let name = format!("eval-{it:08}");
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(ckpts.join(&name).join("best.json")).unwrap()).unwrap();
+        assert_eq!(
+            (info["iteration"].as_u64(), info["validation_mean"].as_f64()),
+            (Some(*it), Some(*mean))
+        );
+        let json = dir.path().join(format!("{name}.json"));
+        run_ok(&[
+            "eval",
+            run.to_str().unwrap(),
+            "--checkpoint",
+            &name,
+            "--episodes",
+            "3",
+            "--seed",
+            "2000000",
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(report["mean"].as_f64(), Some(*mean), "{name}: {report}");
+    }
+    let best = validation
+        .iter()
+        .fold(validation[0], |b, v| if v.1 > b.1 { *v } else { b });
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ckpts.join("best/best.json")).unwrap()).unwrap();
+    assert_eq!(info["iteration"].as_u64(), Some(best.0));
+    for it in [3, 6, 9, 12] {
+        assert!(ckpts.join(format!("iter-{it:08}/trainer.json")).exists(), "iter-{it}");
+    }
+}
