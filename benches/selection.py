@@ -1,10 +1,11 @@
 """How the rule that chooses a run's agent changes its test score (issue 18).
 
-    python benches/selection.py OUT.md RUN_DIR [RUN_DIR ...]
+    python benches/selection.py [--every 5,10,20] OUT.md RUN_DIR [RUN_DIR ...]
 
 Each RUN_DIR is a `wmrun train` run with `eval.keep = true`, so every validation evaluation
 (`eval.every`, 20 tracks from seed 2,000,000) left its agent in `checkpoints/eval-N`. For
-each rule "validate every K iterations (K = 5, 10, 20), keep the best", this picks the agent
+each rule "validate every K iterations (`--every`, default K = 5, 10, 20; each K a
+multiple of the run's `eval.every`), keep the best", this picks the agent
 the rule would have kept, using the validation scores only (the run's last evaluation is
 always one of them, as in training), then tests that agent with `wmrun eval RUN --checkpoint
 eval-N --episodes 100` (tracks 1,000,000 on; the reports are cached as
@@ -18,7 +19,6 @@ import pathlib
 import subprocess
 import sys
 
-RULES = (5, 10, 20)
 
 
 def validations(run):
@@ -49,17 +49,22 @@ def test(run, iteration):
 
 
 def main():
-    if len(sys.argv) < 3:
+    args = sys.argv[1:]
+    rules = (5, 10, 20)
+    if args[:1] == ["--every"] and len(args) > 1:
+        rules = tuple(int(k) for k in args[1].split(","))
+        args = args[2:]
+    if len(args) < 2:
         sys.exit(__doc__)
-    out = pathlib.Path(sys.argv[1])
-    header = "| run | " + " | ".join(f"every {k}: chosen (validation) | test" for k in RULES) + " |"
-    lines = [header, "| --- |" + " --- | --- |" * len(RULES)]
-    means = {k: [] for k in RULES}
-    for arg in sys.argv[2:]:
+    out = pathlib.Path(args[0])
+    header = "| run | " + " | ".join(f"every {k}: chosen (validation) | test" for k in rules) + " |"
+    lines = [header, "| --- |" + " --- | --- |" * len(rules)]
+    means = {k: [] for k in rules}
+    for arg in args[1:]:
         run = pathlib.Path(arg)
         vals = validations(run)
         cells = []
-        for k in RULES:
+        for k in rules:
             it, v = chosen(vals, k)
             rep = test(run, it)
             means[k].append(rep["mean"])
