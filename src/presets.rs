@@ -146,7 +146,7 @@ mod tests {
         assert_eq!(wm.name, "vae-mdnrnn");
         assert_eq!(wm.config["features"], "z_h");
         assert!(!c.imagination.enabled);
-        assert_eq!(c.world_model_training.every, 5);
+        assert_eq!(c.world_model_training.every, 2);
         assert_eq!(c.world_model_training.replay, 1.0);
         assert_eq!(c.pretrain.episodes, 60);
         assert_eq!(c.run.stall_steps, 25);
@@ -173,6 +173,7 @@ mod tests {
         assert_eq!(t.env.config["continuous"], false);
         assert_eq!(t.env.config["throttle_axis"], false);
         assert_eq!(t.policy.config["ent_coef"], 0.0);
+        assert_eq!(t.world_model_training.every, 5);
         for k in super::GAUSSIAN_KEYS {
             assert!(t.policy.config.get(k).is_none(), "{k}");
         }
@@ -191,6 +192,7 @@ mod tests {
         for k in super::GAUSSIAN_KEYS.into_iter().chain(["ent_coef"]) {
             put_back(&mut t.policy.config, &d.policy.config, k);
         }
+        t.world_model_training.every = d.world_model_training.every;
         t.run.preset = d.run.preset.clone();
         assert_eq!(t, d);
         // For the pixel baseline it is the driving preset; `throttle` is the driving preset.
