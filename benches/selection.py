@@ -20,7 +20,6 @@ import subprocess
 import sys
 
 
-
 def validations(run):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     return [(r["iteration"], r["eval/return_mean"]) for r in rows if r.get("eval/return_mean") is not None]
