@@ -115,7 +115,10 @@ pub fn two_rows(top: &[Tensor], bottom: &[Tensor], scale: usize) -> Result<Canva
 }
 
 /// Writes RGB `[h, w, 3]` frames as a looping GIF (`delay_cs` hundredths of a second per
-/// frame), atomically.
+/// frame), atomically. One palette of 256 colours, learnt (NeuQuant) from a sample of the
+/// frames, serves them all, and each distinct colour is looked up once: a frame costs a
+/// table lookup per pixel, where a palette per frame cost a quantisation per frame (about
+/// 70% of a 20-track evaluation that records one).
 pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
     let first = frames.first().ok_or_else(|| Error::other("no frames to record"))?;
     let (h, w) = match first.shape() {
@@ -128,21 +131,70 @@ pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
         u16::try_from(w).map_err(|_| Error::Shape("frame too wide for GIF".into()))?,
         u16::try_from(h).map_err(|_| Error::Shape("frame too tall for GIF".into()))?,
     );
+    let pixels: Vec<&[u8]> = frames
+        .iter()
+        .map(|f| match (f.shape(), f.as_u8()) {
+            ([fh, fw, 3], Some(px)) if *fh == h && *fw == w => Ok(px),
+            (s, Some(_)) => Err(Error::Shape(format!(
+                "a frame of shape {s:?} among frames of [{h}, {w}, 3]"
+            ))),
+            (_, None) => Err(Error::Shape("frames must be u8".into())),
+        })
+        .collect::<Result<_>>()?;
+    let palette = Palette::learn(&pixels);
     let mut bytes = Vec::new();
     {
-        let mut enc =
-            gif::Encoder::new(&mut bytes, w16, h16, &[]).map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
-        enc.set_repeat(gif::Repeat::Infinite)
-            .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
-        for f in frames {
-            let px = f.as_u8().ok_or_else(|| Error::Shape("frames must be u8".into()))?;
-            let mut frame = gif::Frame::from_rgb_speed(w16, h16, px, 10);
+        let gif_err = |e: gif::EncodingError| Error::other(format!("GIF encoder: {e}"));
+        let mut enc = gif::Encoder::new(&mut bytes, w16, h16, &palette.colors).map_err(gif_err)?;
+        enc.set_repeat(gif::Repeat::Infinite).map_err(gif_err)?;
+        let mut cache = std::collections::HashMap::new();
+        for px in pixels {
+            let indices: Vec<u8> = px.chunks_exact(3).map(|c| palette.index(&mut cache, c)).collect();
+            let mut frame = gif::Frame::from_indexed_pixels(w16, h16, indices, None);
             frame.delay = delay_cs;
-            enc.write_frame(&frame)
-                .map_err(|e| Error::other(format!("GIF encoder: {e}")))?;
+            enc.write_frame(&frame).map_err(gif_err)?;
         }
     }
     wm_core::write_atomic(path, &bytes)
+}
+
+/// A GIF's global palette and the quantiser that maps colours into it.
+struct Palette {
+    quant: color_quant::NeuQuant,
+    /// `[r, g, b]` x 256.
+    colors: Vec<u8>,
+}
+
+impl Palette {
+    /// Pixels NeuQuant learns from at most (spread evenly over the frames).
+    const SAMPLE: usize = 1 << 20;
+
+    /// The palette of a sample of `frames` (RGB bytes each).
+    fn learn(frames: &[&[u8]]) -> Palette {
+        let total: usize = frames.iter().map(|f| f.len() / 3).sum();
+        let step = total.div_ceil(Self::SAMPLE).max(1);
+        let mut rgba = Vec::with_capacity(4 * total.div_ceil(step));
+        let mut k = 0usize;
+        for f in frames {
+            for c in f.chunks_exact(3) {
+                if k.is_multiple_of(step) {
+                    rgba.extend_from_slice(&[c[0], c[1], c[2], 255]);
+                }
+                k += 1;
+            }
+        }
+        let quant = color_quant::NeuQuant::new(10, 256, &rgba);
+        let colors = quant.color_map_rgb();
+        Palette { quant, colors }
+    }
+
+    /// The palette index of RGB `c`, remembered in `cache`.
+    fn index(&self, cache: &mut std::collections::HashMap<[u8; 3], u8>, c: &[u8]) -> u8 {
+        let key = [c[0], c[1], c[2]];
+        *cache
+            .entry(key)
+            .or_insert_with(|| self.quant.index_of(&[c[0], c[1], c[2], 255]) as u8)
+    }
 }
 
 #[cfg(test)]
@@ -170,5 +222,52 @@ mod tests {
         // An RGB frame [h, w, 3] is left alone.
         let rgb = Tensor::from_u8(&[20, 20, 3], vec![7; 1200]).unwrap();
         assert!(channels_last(&rgb).unwrap().bitwise_eq(&rgb));
+    }
+
+    /// The GIF decodes to the frames' colours: every frame, every pixel within a few levels
+    /// of what was drawn (one palette serves frames of different colours), and frames of
+    /// another size are refused.
+    #[test]
+    fn a_gif_holds_every_frame_in_its_colours() {
+        let (h, w) = (12, 20);
+        let colours: [[u8; 3]; 5] = [
+            [102, 204, 102],
+            [105, 105, 105],
+            [255, 0, 0],
+            [250, 250, 250],
+            [0, 0, 0],
+        ];
+        let frames: Vec<Tensor> = (0..4)
+            .map(|f| {
+                let px: Vec<u8> = (0..h * w)
+                    .flat_map(|i| colours[(i / w + f + i % 3) % colours.len()])
+                    .collect();
+                Tensor::from_u8(&[h, w, 3], px).unwrap()
+            })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.gif");
+        write_gif(&path, &frames, 5).unwrap();
+        let mut opts = gif::DecodeOptions::new();
+        opts.set_color_output(gif::ColorOutput::RGBA);
+        let mut dec = opts.read_info(std::fs::File::open(&path).unwrap()).unwrap();
+        let mut n = 0;
+        while let Some(frame) = dec.read_next_frame().unwrap() {
+            assert_eq!((frame.width as usize, frame.height as usize, frame.delay), (w, h, 5));
+            let want = frames[n].as_u8().unwrap();
+            for (got, want) in frame.buffer.chunks_exact(4).zip(want.chunks_exact(3)) {
+                for c in 0..3 {
+                    assert!(
+                        (got[c] as i32 - want[c] as i32).abs() <= 4,
+                        "frame {n}: {got:?} for {want:?}"
+                    );
+                }
+            }
+            n += 1;
+        }
+        assert_eq!(n, frames.len());
+        let odd = Tensor::from_u8(&[h, w + 1, 3], vec![0; h * (w + 1) * 3]).unwrap();
+        let err = write_gif(&path, &[frames[0].clone(), odd], 5).unwrap_err().to_string();
+        assert!(err.contains("among frames of"), "{err}");
     }
 }
