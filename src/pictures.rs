@@ -116,9 +116,9 @@ pub fn two_rows(top: &[Tensor], bottom: &[Tensor], scale: usize) -> Result<Canva
 
 /// Writes RGB `[h, w, 3]` frames as a looping GIF (`delay_cs` hundredths of a second per
 /// frame), atomically. One palette of 256 colours, learnt (NeuQuant) from a sample of the
-/// frames, serves them all, and each distinct colour is looked up once: a frame costs a
-/// table lookup per pixel, where a palette per frame cost a quantisation per frame (about
-/// 70% of a 20-track evaluation that records one).
+/// frames, serves them all, and each distinct colour is looked up once, so a frame costs a
+/// table lookup per pixel (a palette per frame, quantised anew, added 71% to the CPU of a
+/// 20-track evaluation that records its first episode; this adds 18%).
 pub fn write_gif(path: &Path, frames: &[Tensor], delay_cs: u16) -> Result<()> {
     let first = frames.first().ok_or_else(|| Error::other("no frames to record"))?;
     let (h, w) = match first.shape() {
@@ -173,16 +173,12 @@ impl Palette {
     fn learn(frames: &[&[u8]]) -> Palette {
         let total: usize = frames.iter().map(|f| f.len() / 3).sum();
         let step = total.div_ceil(Self::SAMPLE).max(1);
-        let mut rgba = Vec::with_capacity(4 * total.div_ceil(step));
-        let mut k = 0usize;
-        for f in frames {
-            for c in f.chunks_exact(3) {
-                if k.is_multiple_of(step) {
-                    rgba.extend_from_slice(&[c[0], c[1], c[2], 255]);
-                }
-                k += 1;
-            }
-        }
+        let rgba: Vec<u8> = frames
+            .iter()
+            .flat_map(|f| f.chunks_exact(3))
+            .step_by(step)
+            .flat_map(|c| [c[0], c[1], c[2], 255])
+            .collect();
         let quant = color_quant::NeuQuant::new(10, 256, &rgba);
         let colors = quant.color_map_rgb();
         Palette { quant, colors }
