@@ -11,7 +11,8 @@ the rule would have kept, using validation scores only (the run's last evaluatio
 one of them, as in training), then tests that agent with `wmrun eval RUN --checkpoint eval-N
 --episodes 100` (tracks 1,000,000 on).
 
-Validation on N tracks other than the run's own is measured afresh: `wmrun eval RUN
+Validation on fewer tracks than the run's own is read from the run's `eval/iter-N.json`
+(every validation track's return, written by the run). Validation on more is measured afresh: `wmrun eval RUN
 --checkpoint eval-N --seed 2000000 --episodes <largest N>`, the first N returns of which are
 what a run with `eval.episodes = N` would have scored (episode i is track 2,000,000 + i, and
 the evaluations never touch the training). The script checks that the first `eval.episodes`
@@ -68,6 +69,11 @@ def validation(run, iteration, n, own_n, own_score, largest):
     """The mean over the first n validation tracks of the agent kept at `iteration`."""
     if n == own_n:
         return own_score
+    logged = run / "eval" / f"iter-{iteration:08}.json"
+    if logged.exists():  # the run's own track-by-track report (wmrun writes it since 2026-12-24)
+        returns = json.loads(logged.read_text())["returns"]
+        if len(returns) >= n:
+            return sum(returns[:n]) / n
     out = run / "selection" / f"validation-eval-{iteration:08}.json"
     rep = wmrun_eval(run, iteration, out, VALIDATION_SEED, largest)
     returns = rep["returns"]

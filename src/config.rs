@@ -199,7 +199,8 @@ impl Default for ImaginationSection {
 pub struct EvalSection {
     /// Evaluate the deterministic policy every this many iterations (and at the end) on
     /// `episodes` held-out tracks (`eval/...` metrics; the best-scoring agent is kept as
-    /// `checkpoints/best`); 0 = never. Default 0 (the carracing presets set it).
+    /// `checkpoints/best`; every track's return in `<run>/eval/iter-NNNNNNNN.json`, the
+    /// report format of `wmrun eval --json`); 0 = never. Default 0 (the carracing presets set it).
     pub every: usize,
     /// Episodes of each evaluation. Default 20.
     pub episodes: usize,

@@ -158,6 +158,8 @@ mod tests {
         assert_eq!(c.policy.config["ent_coef"], 0.005);
         assert_eq!(c.policy.config["clip_vloss"], false);
         assert_eq!(c.policy.config["normalize_inputs"], true);
+        // The run's agent is chosen every 20 iterations on 30 validation tracks from 2,000,000.
+        assert_eq!((c.eval.every, c.eval.episodes, c.eval.seed), (20, 30, 2_000_000));
         // The frame budget: pretraining episodes plus decisions times the repeat.
         let frames = c.pretrain.episodes as u64 * 1000 + c.run.total_steps * 4;
         assert!(frames <= 2_000_000, "{frames}");

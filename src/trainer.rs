@@ -428,15 +428,13 @@ impl<'r> Trainer<'r> {
     fn evaluate(&mut self, iteration: u64) -> Result<(Metrics, Option<PathBuf>)> {
         let eval_start = Instant::now();
         let mut metrics = Metrics::new();
+        let eval_dir = self.dir.join("eval");
+        std::fs::create_dir_all(&eval_dir)
+            .map_err(|e| Error::Io(format!("cannot create {}: {e}", eval_dir.display())))?;
         let record = self
             .eval
             .record
-            .then(|| self.dir.join("eval").join(format!("iter-{iteration:08}.gif")));
-        if let Some(gif) = &record {
-            let parent = gif.parent().expect("a file in eval/");
-            std::fs::create_dir_all(parent)
-                .map_err(|e| Error::Io(format!("cannot create {}: {e}", parent.display())))?;
-        }
+            .then(|| eval_dir.join(format!("iter-{iteration:08}.gif")));
         let opts = crate::eval::EvalOptions {
             episodes: self.eval.episodes,
             seed: self.eval.seed,
@@ -446,9 +444,27 @@ impl<'r> Trainer<'r> {
         };
         self.bar
             .set_message(format!("evaluating on {} tracks", self.eval.episodes));
-        let (returns, _) = crate::eval::play(self.registry, &self.config, &mut self.agent, &opts)?;
+        let (returns, lengths) = crate::eval::play(self.registry, &self.config, &mut self.agent, &opts)?;
         let threshold = self.spec.metadata.get("reward_threshold").and_then(|t| t.as_f64());
         let st = crate::eval::ReturnStats::of(&returns, threshold);
+        // Every track's return, in the report format of `wmrun eval --json`, so a rule that
+        // chooses the agent on fewer tracks can be judged from the run alone.
+        let report = crate::eval::EvalReport {
+            run: self.dir.display().to_string(),
+            checkpoint: format!("validation at iteration {iteration}"),
+            trained_env_steps: self.c.env_steps,
+            env: self.spec.id.clone(),
+            seed: self.eval.seed,
+            deterministic: true,
+            returns: returns.clone(),
+            lengths,
+            threshold,
+            training_seeds_checked: 0,
+        };
+        wm_core::write_atomic(
+            &eval_dir.join(format!("iter-{iteration:08}.json")),
+            report.to_json()?.as_bytes(),
+        )?;
         metrics.insert("eval/return_mean".into(), st.mean);
         metrics.insert("eval/return_std".into(), st.std);
         metrics.insert("eval/return_min".into(), st.min);

@@ -995,7 +995,8 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
 
 /// `eval.keep` keeps every evaluated agent as `checkpoints/eval-N`, with what it scored,
 /// and `run.keep_checkpoints = 0` every periodic checkpoint: each kept agent, evaluated
-/// afterwards on the validation tracks, scores what it scored during the run, to the bit.
+/// afterwards on the validation tracks, scores what it scored during the run, to the bit, and
+/// track by track what the run wrote in `eval/iter-N.json`.
 #[test]
 fn kept_evaluations_and_checkpoints_can_be_evaluated_afterwards() {
     let dir = tempfile::tempdir().unwrap();
@@ -1056,6 +1057,20 @@ fn kept_evaluations_and_checkpoints_can_be_evaluated_afterwards() {
         ]);
         let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
         assert_eq!(report["mean"].as_f64(), Some(*mean), "{name}: {report}");
+        // The run wrote every validation track's return; they are the afterwards eval's.
+        let own_file = run.join(format!("eval/iter-{it:08}.json"));
+        let own: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&own_file).unwrap()).unwrap();
+        assert_eq!(
+            (
+                &own["returns"],
+                &own["lengths"],
+                own["mean"].as_f64(),
+                own["seed"].as_u64()
+            ),
+            (&report["returns"], &report["lengths"], Some(*mean), Some(2_000_000)),
+            "{}",
+            own_file.display()
+        );
     }
     let best = validation
         .iter()
