@@ -12,7 +12,8 @@ one of them, as in training), then tests that agent with `wmrun eval RUN --check
 --episodes 100` (tracks 1,000,000 on).
 
 Validation on fewer tracks than the run's own is read from the run's `eval/iter-N.json`
-(every validation track's return, written by the run). Validation on more is measured afresh: `wmrun eval RUN
+(every validation track's return, written by the run; older runs have none). Validation on
+more is measured afresh: `wmrun eval RUN
 --checkpoint eval-N --seed 2000000 --episodes <largest N>`, the first N returns of which are
 what a run with `eval.episodes = N` would have scored (episode i is track 2,000,000 + i, and
 the evaluations never touch the training). The script checks that the first `eval.episodes`
@@ -70,7 +71,7 @@ def validation(run, iteration, n, own_n, own_score, largest):
     if n == own_n:
         return own_score
     logged = run / "eval" / f"iter-{iteration:08}.json"
-    if logged.exists():  # the run's own track-by-track report (wmrun writes it since 2026-12-24)
+    if logged.exists():  # the run's own track-by-track report
         returns = json.loads(logged.read_text())["returns"]
         if len(returns) >= n:
             return sum(returns[:n]) / n

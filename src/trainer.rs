@@ -445,8 +445,6 @@ impl<'r> Trainer<'r> {
         self.bar
             .set_message(format!("evaluating on {} tracks", self.eval.episodes));
         let (returns, lengths) = crate::eval::play(self.registry, &self.config, &mut self.agent, &opts)?;
-        let threshold = self.spec.metadata.get("reward_threshold").and_then(|t| t.as_f64());
-        let st = crate::eval::ReturnStats::of(&returns, threshold);
         // Every track's return, in the report format of `wmrun eval --json`, so a rule that
         // chooses the agent on fewer tracks can be judged from the run alone.
         let report = crate::eval::EvalReport {
@@ -454,13 +452,14 @@ impl<'r> Trainer<'r> {
             checkpoint: format!("validation at iteration {iteration}"),
             trained_env_steps: self.c.env_steps,
             env: self.spec.id.clone(),
-            seed: self.eval.seed,
-            deterministic: true,
-            returns: returns.clone(),
+            seed: opts.seed,
+            deterministic: !opts.stochastic,
+            returns,
             lengths,
-            threshold,
+            threshold: self.spec.metadata.get("reward_threshold").and_then(|t| t.as_f64()),
             training_seeds_checked: 0,
         };
+        let st = report.stats();
         wm_core::write_atomic(
             &eval_dir.join(format!("iter-{iteration:08}.json")),
             report.to_json()?.as_bytes(),
