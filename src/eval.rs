@@ -379,15 +379,15 @@ pub const BATCH_ROWS: usize = 20;
 
 /// The `n` envs' actions for observations `obs` (`[n, ...]`), the agent acting on a batch of
 /// `width` rows (`obs` then copies of its first row), with the world model's `state` of
-/// `width` rows stepped; returns the first `n` actions.
-fn act_padded(
+/// `width` rows stepped; returns the first `n` actions and their log-probabilities.
+pub(crate) fn act_padded(
     agent: &mut Agent,
     obs: &Tensor,
     state: &mut Option<Tensor>,
     width: usize,
     mode: ActMode,
     spec: &EnvSpec,
-) -> Result<Tensor> {
+) -> Result<(Tensor, Vec<f32>)> {
     let n = obs.shape().first().copied().unwrap_or(0);
     let obs = rows_of(obs, (0..width).map(|i| if i < n { i } else { 0 }))?;
     let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
@@ -396,7 +396,7 @@ fn act_padded(
     if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, state, &z) {
         *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
     }
-    rows_of(&out.actions, 0..n)
+    Ok((rows_of(&out.actions, 0..n)?, out.log_probs[..n].to_vec()))
 }
 
 /// The rows `rows` of `t` (`[B, ...]`), in that order; `t` itself when they are all of it.
@@ -482,7 +482,7 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
         } else {
             ActMode::Deterministic
         };
-        let actions = act_padded(agent, venv.observations(), &mut state, width, mode, &spec)?;
+        let (actions, _) = act_padded(agent, venv.observations(), &mut state, width, mode, &spec)?;
         let step = venv.step(actions.view())?;
         let done_rows: Vec<usize> = (0..n).filter(|&i| step.done(i)).collect();
         for ep in venv.drain_episodes() {

@@ -190,7 +190,14 @@ fn write_parts(
 /// Plays `opts.trace_steps` steps of the agent on one env, episodes seeded
 /// `trace_seed, trace_seed + 1, ...` (the env resets itself at an episode's end), and writes
 /// the observation before each step, the action chosen, its log-probability under the
-/// policy, and whether the step began an episode (`first`, u8), as safetensors.
+/// policy, the reward it got, and whether the step began an episode (`first`, u8), as
+/// safetensors.
+///
+/// The agent acts as `wmrun eval` has it act: on a batch padded to
+/// [`crate::eval::BATCH_ROWS`] rows. A matrix product rounds a row differently in batches of
+/// other sizes, and that last bit can send a chaotic car on another path, so only the same
+/// padding makes the trace's first episode the very episode `wmrun eval --seed trace_seed`
+/// plays (same return, same length).
 fn record_trace(
     registry: &Registry,
     config: &RunConfig,
@@ -203,26 +210,24 @@ fn record_trace(
     let envs = make_envs(registry, &mut config, 1)?;
     let mut venv = VecEnv::new(envs, 1)?;
     venv.reset(Some(opts.trace_seed))?;
+    let width = crate::eval::BATCH_ROWS;
     let mut state = match &mut agent.world_model {
-        Some(wm) => Some(wm.initial_state(1)?),
+        Some(wm) => Some(wm.initial_state(width)?),
         None => None,
     };
     let fresh = state.clone();
-    let (mut obs_bytes, mut actions, mut first, mut log_probs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut obs_bytes, mut actions, mut first) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut log_probs, mut rewards) = (Vec::new(), Vec::new());
     let mut starts = true;
     for _ in 0..opts.trace_steps {
         let obs = venv.observations().clone();
-        obs_bytes.push(obs.clone());
         first.push(starts as u8);
-        let (x, z) = agent.inputs(obs.view(), state.as_ref())?;
-        let out = agent.policy.act(x.view(), ActMode::Deterministic)?;
-        crate::agent::check_act(&out, 1, &spec.action_space)?;
-        if let (Some(wm), Some(s), Some(z)) = (&mut agent.world_model, &mut state, &z) {
-            *s = wm.predict(s.view(), z.view(), out.actions.view())?.state;
-        }
-        actions.push(out.actions.clone());
-        log_probs.extend_from_slice(&out.log_probs);
-        let step = venv.step(out.actions.view())?;
+        let (action, log_prob) = crate::eval::act_padded(agent, &obs, &mut state, width, ActMode::Deterministic, spec)?;
+        obs_bytes.push(obs);
+        actions.push(action.clone());
+        log_probs.extend_from_slice(&log_prob);
+        let step = venv.step(action.view())?;
+        rewards.push(step.rewards[0] as f32);
         starts = step.done(0);
         if starts && let (Some(s), Some(f)) = (&mut state, &fresh) {
             *s = f.clone();
@@ -232,10 +237,12 @@ fn record_trace(
     let act = stack(&actions)?;
     let first = Tensor::from_u8(&[first.len()], first)?;
     let log_probs = Tensor::from_f32(&[log_probs.len()], log_probs)?;
+    let rewards = Tensor::from_f32(&[rewards.len()], rewards)?;
     let bytes = trace_bytes(&[
         ("observations", &obs),
         ("actions", &act),
         ("log_probs", &log_probs),
+        ("rewards", &rewards),
         ("first", &first),
     ])?;
     wm_core::write_atomic(path, &bytes)

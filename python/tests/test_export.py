@@ -114,6 +114,17 @@ def test_world_model_agent_chooses_the_rust_actions(tmp_path, features):
     mismatched = np.flatnonzero(chosen != wanted)
     assert mismatched.size == 0, f"actions differ at steps {mismatched[:10]}: {chosen[mismatched[:10]]} vs {wanted[mismatched[:10]]}"
 
+    # The trace's first episode is the very one `wmrun eval` plays on the trace's seed (the
+    # agent acts on the same padded batch, so its actions round the same way).
+    trace = load_file(str(out / "trace.safetensors"))
+    second = int(np.flatnonzero(trace["first"])[1])
+    report = tmp_path / "eval1.json"
+    run("eval", str(tmp_path / "r"), "--episodes", "1", "--json", str(report))
+    played = json.loads(report.read_text())
+    assert played["seed"] == 1_000_000 and played["lengths"] == [second]
+    traced = float(trace["rewards"][:second].astype(np.float64).sum())
+    assert abs(played["returns"][0] - traced) < 1e-2, (played["returns"][0], traced)
+
 
 @pytest.mark.parametrize(
     "head, setting",
