@@ -582,7 +582,7 @@ mod tests {
         let one = rows_of(&four, 0..1).unwrap();
         let act = |agent: &mut Agent, obs: &Tensor| {
             let mut state = Some(agent.world_model.as_mut().unwrap().initial_state(BATCH_ROWS).unwrap());
-            let a = act_padded(agent, obs, &mut state, BATCH_ROWS, ActMode::Deterministic, &spec).unwrap();
+            let (a, _) = act_padded(agent, obs, &mut state, BATCH_ROWS, ActMode::Deterministic, &spec).unwrap();
             let s = state.unwrap();
             (rows_of(&a, 0..1).unwrap(), rows_of(&s, 0..1).unwrap())
         };
