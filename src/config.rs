@@ -140,6 +140,12 @@ pub struct WorldModelTrainingSection {
     /// Refits stop once the run has taken this many env steps (0 = never stop), so the
     /// policy's inputs hold still for the rest of the run. Default 0.
     pub until: u64,
+    /// Shrink the refits with the run, as the policy's learning rate anneals: the refit after
+    /// iteration `i` of `n` trains on the first `round((1 - i / n) * k)` of the `k` batches it
+    /// drew (the same draws either way), so the world model moves less as the policy can follow
+    /// it less. Default false. Not yet measured on the driving default (RESULTS.md, eleventh
+    /// session, has why it is worth a try).
+    pub anneal: bool,
     /// Windows of the pretraining data (`<run>/pretrain/data`, or the `data` folder beside
     /// `pretrain.checkpoint`) mixed into each refit, per window of the rollout: 1.0 trains on
     /// as many old windows as new ones, so the model keeps what the Brownian episodes showed
@@ -157,6 +163,7 @@ impl Default for WorldModelTrainingSection {
         WorldModelTrainingSection {
             every: 1,
             until: 0,
+            anneal: false,
             replay: 0.0,
             seq_len: 32,
             batch: 16,

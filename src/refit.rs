@@ -76,13 +76,16 @@ fn segments(d: &RealData, n: usize) -> Result<Vec<Episode>> {
     Ok(out)
 }
 
-/// Phase 4: the world model learns from the last rollout's windows.
+/// Phase 4: the world model learns from the last rollout's windows: the first
+/// `round(keep * k)` of the `k` batches drawn (`keep` is 1 unless `world_model_training.anneal`
+/// shrinks it; the draws do not depend on it).
 pub(crate) fn update_world_model(
     wm: &mut dyn WorldModel,
     d: &RealData,
     n: usize,
     replay: &[Episode],
     training: &crate::config::WorldModelTrainingSection,
+    keep: f64,
     rng: &mut ChaCha8Rng,
 ) -> Result<Metrics> {
     let eps = segments(d, n)?;
@@ -112,13 +115,17 @@ pub(crate) fn update_world_model(
         starts.swap(i, rng.random_range(0..=i));
     }
     let mut sum = Metrics::new();
-    let batches: Vec<&[(usize, usize)]> = starts.chunks(training.batch).collect();
-    for b in &batches {
+    let drawn: Vec<&[(usize, usize)]> = starts.chunks(training.batch).collect();
+    let take = ((drawn.len() as f64 * keep.clamp(0.0, 1.0)).round() as usize).min(drawn.len());
+    let batches = &drawn[..take];
+    for b in batches {
         let m = wm.train(&sequence_batch(&eps, l, b)?)?;
         for (k, v) in m {
             *sum.entry(k).or_insert(0.0) += v / batches.len() as f64;
         }
     }
+    sum.insert("batches".into(), take as f64);
+    sum.insert("batches_drawn".into(), drawn.len() as f64);
     sum.insert("sequences".into(), fresh as f64);
     if old > 0 {
         sum.insert("replayed_sequences".into(), old as f64);

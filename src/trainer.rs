@@ -378,7 +378,13 @@ impl<'r> Trainer<'r> {
         let wm_start = Instant::now();
         let mut wm_metrics = Metrics::new();
         if train_wm && let Some(wm) = &mut self.agent.world_model {
-            wm_metrics = update_world_model(wm.as_mut(), &real, got, &self.replay, &self.wmt, &mut self.c.rng)?;
+            // `world_model_training.anneal`: linearly to nothing over the run, as the policy's rate.
+            let keep = if self.wmt.anneal {
+                1.0 - iteration as f64 / self.iterations as f64
+            } else {
+                1.0
+            };
+            wm_metrics = update_world_model(wm.as_mut(), &real, got, &self.replay, &self.wmt, keep, &mut self.c.rng)?;
             if let Some(remote) = &mut self.remote {
                 remote.world_model_changed();
             }

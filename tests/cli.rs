@@ -908,8 +908,8 @@ fn config_names_the_preset_file() {
 
 /// The world-model update keys: `world_model_training.replay` mixes windows of the pretraining
 /// episodes into each update (as many as the rollout gives, at 1.0), and
-/// `world_model_training.until` stops the updates once the run has taken that many env steps.
-/// Without pretraining episodes to replay, the run refuses to start and names the key.
+/// `world_model_training.until` stops the updates once the run has taken that many env steps,
+/// and `world_model_training.anneal` shrinks them over the run. Without pretraining episodes to replay, the run refuses to start and names the key.
 #[test]
 fn world_model_updates_replay_pretraining_and_stop_when_told() {
     let dir = tempfile::tempdir().unwrap();
@@ -959,6 +959,29 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
     }
     // Iteration 3 starts at 512 env steps: no update.
     assert!(m[2].get("world_model/sequences").is_none(), "{}", m[2]);
+
+    // `world_model_training.anneal`: the refit after iteration i of 4 trains on the first
+    // round((1 - i / 4) * k) of the k batches it drew, and the last iteration has none.
+    let o = train(
+        "anneal",
+        &[
+            "run.total_steps=1024",
+            "pretrain.episodes=2",
+            "world_model_training.replay=1.0",
+            "world_model_training.anneal=true",
+            "world_model_training.batch=2",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = metrics_without_timing(&out.join("anneal"));
+    assert_eq!(m.len(), 4, "1024 steps of 2 x 128");
+    for (i, x) in m[..3].iter().enumerate() {
+        let drawn = x["world_model/batches_drawn"].as_f64().unwrap();
+        assert!(drawn >= 2.0, "{x}");
+        let keep = 1.0 - (i + 1) as f64 / 4.0;
+        assert_eq!(x["world_model/batches"].as_f64(), Some((drawn * keep).round()), "{x}");
+    }
+    assert!(m[3].get("world_model/batches").is_none(), "{}", m[3]);
 
     // The last iteration never updates the world model (no policy update would follow it),
     // and an evaluation sees the world model its policy has just learnt from: iteration 1's
