@@ -116,7 +116,7 @@ pub(crate) fn update_world_model(
     }
     let mut sum = Metrics::new();
     let drawn: Vec<&[(usize, usize)]> = starts.chunks(training.batch).collect();
-    let take = ((drawn.len() as f64 * keep.clamp(0.0, 1.0)).round() as usize).min(drawn.len());
+    let take = (drawn.len() as f64 * keep.clamp(0.0, 1.0)).round() as usize;
     let batches = &drawn[..take];
     for b in batches {
         let m = wm.train(&sequence_batch(&eps, l, b)?)?;

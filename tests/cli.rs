@@ -909,7 +909,8 @@ fn config_names_the_preset_file() {
 /// The world-model update keys: `world_model_training.replay` mixes windows of the pretraining
 /// episodes into each update (as many as the rollout gives, at 1.0), and
 /// `world_model_training.until` stops the updates once the run has taken that many env steps,
-/// and `world_model_training.anneal` shrinks them over the run. Without pretraining episodes to replay, the run refuses to start and names the key.
+/// and `world_model_training.anneal` shrinks them over the run. Without pretraining episodes
+/// to replay, the run refuses to start and names the key.
 #[test]
 fn world_model_updates_replay_pretraining_and_stop_when_told() {
     let dir = tempfile::tempdir().unwrap();
@@ -941,7 +942,12 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
         }
         c.output().unwrap()
     };
-    let o = train(
+    let trained = |name: &str, extra: &[&str]| {
+        let o = train(name, extra);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        metrics_without_timing(&out.join(name))
+    };
+    let m = trained(
         "replay",
         &[
             "pretrain.episodes=2",
@@ -949,8 +955,6 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
             "world_model_training.until=512",
         ],
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let m = metrics_without_timing(&out.join("replay"));
     assert_eq!(m.len(), 3, "768 steps of 2 x 128");
     for x in &m[..2] {
         let fresh = x["world_model/sequences"].as_f64().unwrap();
@@ -962,7 +966,7 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
 
     // `world_model_training.anneal`: the refit after iteration i of 4 trains on the first
     // round((1 - i / 4) * k) of the k batches it drew, and the last iteration has none.
-    let o = train(
+    let m = trained(
         "anneal",
         &[
             "run.total_steps=1024",
@@ -972,8 +976,6 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
             "world_model_training.batch=2",
         ],
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let m = metrics_without_timing(&out.join("anneal"));
     assert_eq!(m.len(), 4, "1024 steps of 2 x 128");
     for (i, x) in m[..3].iter().enumerate() {
         let drawn = x["world_model/batches_drawn"].as_f64().unwrap();
@@ -987,11 +989,8 @@ fn world_model_updates_replay_pretraining_and_stop_when_told() {
     // and an evaluation sees the world model its policy has just learnt from: iteration 1's
     // evaluation is the same, bit for bit, whether iteration 1 updates the world model after
     // it (`every = 1`) or not (`every = 2`).
-    let evals = |name: &str, every: &str| {
-        let o = train(name, &["run.total_steps=512", every, "eval.every=1", "eval.episodes=3"]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        metrics_without_timing(&out.join(name))
-    };
+    let evals =
+        |name: &str, every: &str| trained(name, &["run.total_steps=512", every, "eval.every=1", "eval.episodes=3"]);
     let each = evals("each", "world_model_training.every=1");
     let second = evals("second", "world_model_training.every=2");
     assert_eq!(each.len(), 2);
