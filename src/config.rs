@@ -143,8 +143,8 @@ pub struct WorldModelTrainingSection {
     /// Shrink the refits with the run, as the policy's learning rate anneals: the refit after
     /// iteration `i` of `n` trains on the first `round((1 - i / n) * k)` of the `k` batches it
     /// drew (the same draws either way), so the world model moves less as the policy can follow
-    /// it less. Default false. Not yet measured on the driving default (RESULTS.md, eleventh
-    /// session, has why it is worth a try).
+    /// it less. Default false (the driving preset sets it: RESULTS.md, "twelfth session", has
+    /// what it bought).
     pub anneal: bool,
     /// Windows of the pretraining data (`<run>/pretrain/data`, or the `data` folder beside
     /// `pretrain.checkpoint`) mixed into each refit, per window of the rollout: 1.0 trains on

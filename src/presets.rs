@@ -148,6 +148,7 @@ mod tests {
         assert!(!c.imagination.enabled);
         assert_eq!(c.world_model_training.every, 2);
         assert_eq!(c.world_model_training.replay, 1.0);
+        assert!(c.world_model_training.anneal);
         assert_eq!(c.pretrain.episodes, 60);
         assert_eq!(c.run.stall_steps, 25);
         assert_eq!(c.env.config["frame_skip"], 4);
@@ -158,8 +159,8 @@ mod tests {
         assert_eq!(c.policy.config["ent_coef"], 0.005);
         assert_eq!(c.policy.config["clip_vloss"], false);
         assert_eq!(c.policy.config["normalize_inputs"], true);
-        // The run's agent is chosen every 20 iterations on 30 validation tracks from 2,000,000.
-        assert_eq!((c.eval.every, c.eval.episodes, c.eval.seed), (20, 30, 2_000_000));
+        // The run's agent is chosen every 10 iterations on 30 validation tracks from 2,000,000.
+        assert_eq!((c.eval.every, c.eval.episodes, c.eval.seed), (10, 30, 2_000_000));
         // The frame budget: pretraining episodes plus decisions times the repeat.
         let frames = c.pretrain.episodes as u64 * 1000 + c.run.total_steps * 4;
         assert!(frames <= 2_000_000, "{frames}");
@@ -176,6 +177,7 @@ mod tests {
         assert_eq!(t.env.config["throttle_axis"], false);
         assert_eq!(t.policy.config["ent_coef"], 0.0);
         assert_eq!(t.world_model_training.every, 5);
+        assert!(!t.world_model_training.anneal);
         for k in super::GAUSSIAN_KEYS {
             assert!(t.policy.config.get(k).is_none(), "{k}");
         }
@@ -195,6 +197,7 @@ mod tests {
             put_back(&mut t.policy.config, &d.policy.config, k);
         }
         t.world_model_training.every = d.world_model_training.every;
+        t.world_model_training.anneal = d.world_model_training.anneal;
         t.run.preset = d.run.preset.clone();
         assert_eq!(t, d);
         // For the pixel baseline it is the driving preset; `throttle` is the driving preset.
@@ -213,6 +216,7 @@ mod tests {
         assert_eq!(wm.config["features"], "z_zhat");
         assert!(c.imagination.enabled);
         assert_eq!(c.world_model_training.every, 10);
+        assert!(!c.world_model_training.anneal);
         assert_eq!((c.run.num_envs, c.run.rollout_steps), (12, 500));
         assert_eq!(c.env.config["frame_size"], 64);
         assert!(c.env.config.get("frame_skip").is_none());
