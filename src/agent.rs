@@ -30,19 +30,20 @@ pub fn make_envs(registry: &Registry, config: &mut RunConfig, num_envs: usize) -
 }
 
 /// Builds `num_envs` training envs: [`make_envs`], each behind a
-/// [`crate::stall::StallLimit`] when `run.stall_steps > 0`.
+/// [`crate::stall::StallLimit`] when `run.stall_steps > 0` (terminating the stalled episode
+/// when `run.stall_terminates`).
 pub fn training_envs(
     registry: &Registry,
     config: &mut RunConfig,
     num_envs: usize,
 ) -> Result<Vec<Box<dyn wm_core::Env>>> {
     let envs = make_envs(registry, config, num_envs)?;
-    let limit = config.run.stall_steps;
+    let (limit, terminate) = (config.run.stall_steps, config.run.stall_terminates);
     Ok(if limit == 0 {
         envs
     } else {
         envs.into_iter()
-            .map(|e| Box::new(crate::stall::StallLimit::new(e, limit)) as Box<dyn wm_core::Env>)
+            .map(|e| Box::new(crate::stall::StallLimit::new(e, limit).terminating(terminate)) as Box<dyn wm_core::Env>)
             .collect()
     })
 }

@@ -64,6 +64,10 @@ pub struct RunSection {
     /// in a row without a positive reward (carracing: without a new tile); 0 = never.
     /// Evaluation always runs the unmodified env. Default 0 (the carracing presets set it).
     pub stall_steps: u64,
+    /// End a stalled training episode (`stall_steps`) as *terminated* instead of truncated:
+    /// the learner does not bootstrap it, so a stall costs the agent every reward it would
+    /// have earned after it. Default false.
+    pub stall_terminates: bool,
     /// Write TensorBoard event files into `<run>/tensorboard`. Default true.
     pub tensorboard: bool,
     /// Rollout workers in other processes or on other machines (`[run.workers]`).
@@ -293,6 +297,7 @@ impl Default for RunSection {
             presets: true,
             preset: "driving".into(),
             stall_steps: 0,
+            stall_terminates: false,
             tensorboard: true,
             workers: WorkersSection::default(),
         }

@@ -3,8 +3,10 @@
 //! carracing a positive reward is a new tile, so a car that has left the road, spun or
 //! stopped stops filling the rollout with hundreds of steps on the grass.
 //!
-//! The episode is *truncated*, not terminated: the learner bootstraps it from the critic's
-//! value, so the cut does not pretend the task ended. Only training envs are wrapped
+//! By default the episode is *truncated*, not terminated: the learner bootstraps it from the
+//! critic's value, so the cut does not pretend the task ended. With `run.stall_terminates`
+//! it is *terminated*: nothing is bootstrapped, so the stall costs the agent everything it
+//! would have earned after it. Only training envs are wrapped
 //! (`wmrun eval` runs the unmodified env), the wrapper adds `"stalled": true` to the info of
 //! the step that cut an episode, and it draws nothing random: the same actions give the same
 //! cuts, so resume (which replays the current episode's actions) stays exact.
@@ -15,6 +17,7 @@ use wm_core::{Env, EnvSpec, Info, Result, TensorView, TensorViewMut, Transition}
 pub struct StallLimit<E: Env = Box<dyn Env>> {
     inner: E,
     limit: u64,
+    terminate: bool,
     since_progress: u64,
 }
 
@@ -24,8 +27,15 @@ impl<E: Env> StallLimit<E> {
         StallLimit {
             inner,
             limit: limit.max(1),
+            terminate: false,
             since_progress: 0,
         }
+    }
+
+    /// With `terminate`, a stall ends the episode as terminated rather than truncated.
+    pub fn terminating(mut self, terminate: bool) -> Self {
+        self.terminate = terminate;
+        self
     }
 }
 
@@ -47,7 +57,11 @@ impl<E: Env> Env for StallLimit<E> {
             self.since_progress += 1;
         }
         if !t.done() && self.since_progress >= self.limit {
-            t.truncated = true;
+            if self.terminate {
+                t.terminated = true;
+            } else {
+                t.truncated = true;
+            }
             t.info.insert("stalled".into(), true.into());
         }
         Ok(t)
@@ -101,24 +115,32 @@ mod tests {
         }
     }
 
-    fn run(rewards: &[f64], limit: u64) -> Option<usize> {
+    /// The step (1-based) at which the wrapper ends the episode, checking that it ends it the
+    /// way `terminate` says.
+    fn run_as(rewards: &[f64], limit: u64, terminate: bool) -> Option<usize> {
         let mut env = StallLimit::new(
             Script {
                 rewards: rewards.to_vec(),
                 k: 0,
             },
             limit,
-        );
+        )
+        .terminating(terminate);
         env.reset_owned(Some(0)).unwrap();
         let a = Tensor::from_i64(&[], vec![0]).unwrap();
         for k in 0..rewards.len() {
             let (_, t) = env.step_owned(&a).unwrap();
-            if t.truncated {
+            if t.done() {
+                assert_eq!((t.terminated, t.truncated), (terminate, !terminate));
                 assert_eq!(t.info.get("stalled"), Some(&true.into()));
                 return Some(k + 1);
             }
         }
         None
+    }
+
+    fn run(rewards: &[f64], limit: u64) -> Option<usize> {
+        run_as(rewards, limit, false)
     }
 
     #[test]
@@ -131,6 +153,13 @@ mod tests {
         assert_eq!(run(&[0.0; 5], 5), Some(5));
         // Steady progress is never cut.
         assert_eq!(run(&[1.0; 50], 3), None);
+    }
+
+    #[test]
+    fn terminates_instead_when_asked() {
+        let r = [-0.1, 3.0, -0.1, -0.1, 3.0, -0.1, -0.1, -0.1, -0.1, -0.1];
+        assert_eq!(run_as(&r, 3, true), Some(8));
+        assert_eq!(run_as(&[1.0; 50], 3, true), None);
     }
 
     #[test]

@@ -385,7 +385,10 @@ impl<'r> Trainer<'r> {
                 1.0
             };
             wm_metrics = update_world_model(wm.as_mut(), &real, got, &self.replay, &self.wmt, keep, &mut self.c.rng)?;
-            if let Some(remote) = &mut self.remote {
+            // An annealed refit that trained no batch left the world model as it was: the
+            // workers' copy is still current.
+            let trained = wm_metrics.get("batches").is_some_and(|&b| b > 0.0);
+            if trained && let Some(remote) = &mut self.remote {
                 remote.world_model_changed();
             }
         }
