@@ -14,7 +14,7 @@ keeps, each with its test score on the 100 tracks of `wmrun eval RUN --episodes 
 import argparse
 import pathlib
 
-from selection import VALIDATION_SEED, evaluations, wmrun_eval
+from selection import VALIDATION_SEED, evaluations, test, wmrun_eval
 
 
 def mean(report):
@@ -40,8 +40,7 @@ def main():
         _, pick = max(second)
         tests = {}
         for k in {top[0][0], pick}:
-            out = run / "selection" / f"eval-{k:08}.json"
-            tests[k] = mean(wmrun_eval(run, k, out, 1_000_000, 100))
+            tests[k] = mean(test(run, k))
         looks = ", ".join(f"{k}: {m:.1f}" for m, k in second)
         print(f"{run.name}: every {a.every} keeps {top[0][0]} ({top[0][1]:.1f}), test {tests[top[0][0]]:.1f}; "
               f"top {a.top} on {a.tracks} tracks ({looks}) keeps {pick}, test {tests[pick]:.1f}")
