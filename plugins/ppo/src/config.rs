@@ -102,6 +102,10 @@ pub struct PpoConfig {
     /// planned number of updates, [`wm_core::PolicyContext::planned_updates`]; resuming a run
     /// with a larger `run.total_steps` stretches what is left of the schedule). Default 0.
     pub anneal_updates: Anneal,
+    /// The shape of that anneal: the rate at update `u` of `N` is
+    /// `learning_rate * (1 - u / N) ^ anneal_power`. `1` (the default) is the linear anneal;
+    /// above 1 the rate starts the same and falls sooner, so the late updates are smaller.
+    pub anneal_power: f64,
     /// Adam epsilon. Default 1e-5.
     pub adam_eps: f64,
     /// Discount. Default 0.99 (the paper's text says 0.95, its code 0.99).
@@ -167,6 +171,7 @@ impl PpoConfig {
         PpoConfig {
             learning_rate: 1e-4,
             anneal_updates: Anneal::Updates(0),
+            anneal_power: 1.0,
             adam_eps: 1e-5,
             gamma: 0.99,
             gae_lambda: 0.95,
@@ -208,6 +213,7 @@ impl PpoConfig {
             ("adam_eps", self.adam_eps),
             ("clip_coef", self.clip_coef),
             ("max_grad_norm", self.max_grad_norm),
+            ("anneal_power", self.anneal_power),
         ];
         for (k, v) in positive {
             if !(v.is_finite() && v > 0.0) {

@@ -339,8 +339,14 @@ impl Ppo {
         if anneal == 0 {
             return Ok(self.cfg.learning_rate);
         }
-        let frac = 1.0 - (self.updates as f64 / anneal as f64);
-        Ok(self.cfg.learning_rate * frac.max(0.0))
+        let frac = (1.0 - (self.updates as f64 / anneal as f64)).max(0.0);
+        // The linear anneal is computed as it always was, so its runs stay bit for bit the same.
+        let frac = if self.cfg.anneal_power == 1.0 {
+            frac
+        } else {
+            frac.powf(self.cfg.anneal_power)
+        };
+        Ok(self.cfg.learning_rate * frac)
     }
 
     /// Rewards scaled by the running standard deviation of the discounted return.

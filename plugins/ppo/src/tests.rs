@@ -852,6 +852,24 @@ fn anneal_schedule_follows_the_planned_updates() {
         assert!((got - want).abs() < 1e-12, "{lrs:?}");
     }
 
+    // `anneal_power = 2`: the same start, the square of the linear fraction after it.
+    let mut p = make(Some(4));
+    p.cfg.anneal_power = 2.0;
+    let mut lrs = Vec::new();
+    for i in 0..5 {
+        let batch = bandit_rollout(&mut p, i, 4, 2);
+        lrs.push(p.learn(&batch).unwrap()["learning_rate"]);
+    }
+    let want = [1e-3, 0.5625e-3, 0.25e-3, 0.0625e-3, 0.0];
+    for (got, want) in lrs.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{lrs:?}");
+    }
+    let bad = PpoConfig {
+        anneal_power: 0.0,
+        ..PpoConfig::latent()
+    };
+    assert!(bad.validate().unwrap_err().to_string().contains("anneal_power"));
+
     let mut p = make(None);
     let x = Tensor::from_f32(&[1, 1], vec![1.0]).unwrap();
     p.act(x.view(), ActMode::Deterministic).unwrap();
