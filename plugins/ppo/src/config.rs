@@ -104,7 +104,8 @@ pub struct PpoConfig {
     pub anneal_updates: Anneal,
     /// The shape of that anneal: the rate at update `u` of `N` is
     /// `learning_rate * (1 - u / N) ^ anneal_power`. `1` (the default) is the linear anneal;
-    /// above 1 the rate starts the same and falls sooner, so the late updates are smaller.
+    /// above 1 the rate starts the same and falls sooner, so the late updates are smaller;
+    /// below 1 it stays high for longer and falls steeply at the end.
     pub anneal_power: f64,
     /// Adam epsilon. Default 1e-5.
     pub adam_eps: f64,
