@@ -841,29 +841,22 @@ fn anneal_schedule_follows_the_planned_updates() {
         };
         Ppo::new(Kind::Latent, cfg, &context).unwrap()
     };
-    let mut p = make(Some(4));
-    let mut lrs = Vec::new();
-    for i in 0..5 {
-        let batch = bandit_rollout(&mut p, i, 4, 2);
-        lrs.push(p.learn(&batch).unwrap()["learning_rate"]);
-    }
-    let want = [1e-3, 0.75e-3, 0.5e-3, 0.25e-3, 0.0];
-    for (got, want) in lrs.iter().zip(want) {
-        assert!((got - want).abs() < 1e-12, "{lrs:?}");
-    }
-
+    // Five updates of a 4-update plan at `anneal_power` `power` against the rates wanted.
+    let check = |power: f64, want: [f64; 5]| {
+        let mut p = make(Some(4));
+        p.cfg.anneal_power = power;
+        let mut lrs = Vec::new();
+        for i in 0..5 {
+            let batch = bandit_rollout(&mut p, i, 4, 2);
+            lrs.push(p.learn(&batch).unwrap()["learning_rate"]);
+        }
+        for (got, want) in lrs.iter().zip(want) {
+            assert!((got - want).abs() < 1e-12, "power {power}: {lrs:?}");
+        }
+    };
+    check(1.0, [1e-3, 0.75e-3, 0.5e-3, 0.25e-3, 0.0]);
     // `anneal_power = 2`: the same start, the square of the linear fraction after it.
-    let mut p = make(Some(4));
-    p.cfg.anneal_power = 2.0;
-    let mut lrs = Vec::new();
-    for i in 0..5 {
-        let batch = bandit_rollout(&mut p, i, 4, 2);
-        lrs.push(p.learn(&batch).unwrap()["learning_rate"]);
-    }
-    let want = [1e-3, 0.5625e-3, 0.25e-3, 0.0625e-3, 0.0];
-    for (got, want) in lrs.iter().zip(want) {
-        assert!((got - want).abs() < 1e-12, "{lrs:?}");
-    }
+    check(2.0, [1e-3, 0.5625e-3, 0.25e-3, 0.0625e-3, 0.0]);
     let bad = PpoConfig {
         anneal_power: 0.0,
         ..PpoConfig::latent()
