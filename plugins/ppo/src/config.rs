@@ -141,6 +141,12 @@ pub struct PpoConfig {
     pub normalize_inputs: bool,
     /// Initial log standard deviation of the Gaussian head. Default 0.
     pub init_log_std: f64,
+    /// A falling ceiling on the Gaussian head's log standard deviation: after update `u` of
+    /// the anneal's `N` (`anneal_updates`, which must be set), each element of the log std is
+    /// held at or under `init_log_std + (final_log_std - init_log_std) * min(u / N, 1)`, so the
+    /// noisy policy that is trained comes closer, over the run, to the deterministic one that
+    /// is evaluated. Default none (the log std is learnt freely).
+    pub final_log_std: Option<f64>,
     /// The first policy's mean action, one value per element of a Box action space, in the
     /// space's units (the squashed Gaussian's output bias starts at `atanh` of the value
     /// scaled into `(-1, 1)`, kept within +-0.95 of the bounds). Empty (the default): the
@@ -188,6 +194,7 @@ impl PpoConfig {
             normalize_rewards: false,
             normalize_inputs: false,
             init_log_std: 0.0,
+            final_log_std: None,
             init_action: Vec::new(),
             box_head: BoxHead::SquashedGaussian,
             hidden: vec![64],
@@ -233,6 +240,11 @@ impl PpoConfig {
         }
         if !self.init_log_std.is_finite() {
             return Err(Error::config("init_log_std", "must be finite"));
+        }
+        if let Some(f) = self.final_log_std
+            && !f.is_finite()
+        {
+            return Err(Error::config("final_log_std", format!("must be finite, got {f}")));
         }
         if let Some(v) = self.init_action.iter().find(|v| !v.is_finite()) {
             return Err(Error::config("init_action", format!("values must be finite, got {v}")));

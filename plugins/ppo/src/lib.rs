@@ -30,7 +30,7 @@ pub mod gae;
 pub mod net;
 
 use candle_core::{DType as CDType, Device, Tensor as CTensor};
-use config::PpoConfig;
+use config::{Anneal, PpoConfig};
 use dist::Head;
 use net::{Adam, Cnn, Linear, Mlp, Params, ce, flat_inputs, to_vec};
 use rand::{Rng, SeedableRng};
@@ -217,6 +217,20 @@ impl Ppo {
             let bias = head.initial_bias(&cfg.init_action)?;
             params.fill("actor.out.bias", bias)?;
         }
+        if cfg.final_log_std.is_some() {
+            if head.std_dim() == 0 {
+                return Err(Error::config(
+                    "final_log_std",
+                    format!("caps a Gaussian head's log std; {:?} has none", context.action_space),
+                ));
+            }
+            if cfg.anneal_updates == Anneal::Updates(0) {
+                return Err(Error::config(
+                    "final_log_std",
+                    "falls over the anneal's updates: set anneal_updates (a count or \"auto\") too",
+                ));
+            }
+        }
         let log_std = match head.std_dim() {
             0 => None,
             n => Some(params.constant("actor.log_std", &[n], cfg.init_log_std as f32)?),
@@ -347,6 +361,27 @@ impl Ppo {
             frac.powf(self.cfg.anneal_power)
         };
         Ok(self.cfg.learning_rate * frac)
+    }
+
+    /// `final_log_std`: holds the log std at or under its ceiling after `self.updates` updates.
+    fn cap_log_std(&mut self) -> Result<()> {
+        let (Some(fin), Some(_)) = (self.cfg.final_log_std, &self.log_std) else {
+            return Ok(());
+        };
+        let n = match self.anneal_updates {
+            Some(n) => n,
+            None => self.cfg.anneal_updates.updates(None)?,
+        };
+        let frac = (self.updates as f64 / n.max(1) as f64).min(1.0);
+        let cap = (self.cfg.init_log_std + (fin - self.cfg.init_log_std) * frac) as f32;
+        let (_, var) = self
+            .params
+            .vars
+            .iter()
+            .find(|(name, _)| name == "actor.log_std")
+            .ok_or_else(|| Error::other("no parameter actor.log_std"))?;
+        let capped: Vec<f32> = to_vec(var.as_tensor())?.into_iter().map(|x| x.min(cap)).collect();
+        self.params.fill("actor.log_std", capped)
     }
 
     /// Rewards scaled by the running standard deviation of the discounted return.
@@ -639,6 +674,7 @@ impl Policy for Ppo {
             }
         }
         self.updates += 1;
+        self.cap_log_std()?;
         // The next rollout is collected (and learnt from) under statistics that include this one.
         if let Some(stat) = &mut self.input_stat {
             if stat.width == 0 {

@@ -871,3 +871,63 @@ fn anneal_schedule_follows_the_planned_updates() {
     assert!(err.contains("anneal_updates") && err.contains("planned"), "{err}");
     assert_eq!(p.updates, 0);
 }
+
+#[test]
+fn final_log_std_lowers_the_ceiling_over_the_anneal() {
+    let ctx1 = || ctx(vector(1), Space::uniform_box(&[1], DType::F32, -1.0, 1.0));
+    // A strong entropy bonus pushes the log std up at every update; the ceiling, falling from
+    // 0 to -1 over 4 updates, is what holds it down.
+    let make = |final_log_std| {
+        let cfg = PpoConfig {
+            learning_rate: 1e-2,
+            anneal_updates: Anneal::Updates(4),
+            ent_coef: 1.0,
+            init_log_std: 0.0,
+            final_log_std,
+            num_minibatches: 1,
+            update_epochs: 2,
+            ..PpoConfig::latent()
+        };
+        Ppo::new(Kind::Latent, cfg, &ctx1()).unwrap()
+    };
+    let stds = |mut p: Ppo| {
+        (0..6)
+            .map(|i| {
+                let batch = bandit_rollout(&mut p, i, 4, 2);
+                p.learn(&batch).unwrap()["action_std"]
+            })
+            .collect::<Vec<f64>>()
+    };
+    let free = stds(make(None));
+    assert!(
+        free.iter().all(|&s| s > 1.0),
+        "the bonus alone raises the std: {free:?}"
+    );
+    let capped = stds(make(Some(-1.0)));
+    for (u, s) in capped.iter().enumerate() {
+        let cap = -((u + 1) as f64 / 4.0).min(1.0);
+        assert!((s - cap.exp()).abs() < 1e-5, "after update {}: {capped:?}", u + 1);
+    }
+
+    // It needs an anneal to fall over, a Gaussian head, and a finite value.
+    let cfg = PpoConfig {
+        final_log_std: Some(-1.0),
+        ..PpoConfig::latent()
+    };
+    let err = Ppo::new(Kind::Latent, cfg.clone(), &ctx1()).err().unwrap().to_string();
+    assert!(err.contains("final_log_std") && err.contains("anneal_updates"), "{err}");
+    let cfg = PpoConfig {
+        anneal_updates: Anneal::Updates(4),
+        ..cfg
+    };
+    let err = Ppo::new(Kind::Latent, cfg, &ctx(vector(1), Space::Discrete { n: 3, start: 0 }))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("final_log_std"), "{err}");
+    let bad = PpoConfig {
+        final_log_std: Some(f64::NAN),
+        ..PpoConfig::latent()
+    };
+    assert!(bad.validate().unwrap_err().to_string().contains("final_log_std"));
+}
