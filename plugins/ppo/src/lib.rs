@@ -345,11 +345,16 @@ impl Ppo {
         Ok(shape[..lead].iter().product())
     }
 
+    /// The anneal's length in updates: the planned count the host gave, else the config's.
+    fn anneal_len(&self) -> Result<u64> {
+        match self.anneal_updates {
+            Some(n) => Ok(n),
+            None => self.cfg.anneal_updates.updates(None),
+        }
+    }
+
     fn learning_rate(&self) -> Result<f64> {
-        let anneal = match self.anneal_updates {
-            Some(n) => n,
-            None => self.cfg.anneal_updates.updates(None)?,
-        };
+        let anneal = self.anneal_len()?;
         if anneal == 0 {
             return Ok(self.cfg.learning_rate);
         }
@@ -365,22 +370,12 @@ impl Ppo {
 
     /// `final_log_std`: holds the log std at or under its ceiling after `self.updates` updates.
     fn cap_log_std(&mut self) -> Result<()> {
-        let (Some(fin), Some(_)) = (self.cfg.final_log_std, &self.log_std) else {
+        let (Some(fin), Some(log_std)) = (self.cfg.final_log_std, &self.log_std) else {
             return Ok(());
         };
-        let n = match self.anneal_updates {
-            Some(n) => n,
-            None => self.cfg.anneal_updates.updates(None)?,
-        };
-        let frac = (self.updates as f64 / n.max(1) as f64).min(1.0);
+        let frac = (self.updates as f64 / self.anneal_len()?.max(1) as f64).min(1.0);
         let cap = (self.cfg.init_log_std + (fin - self.cfg.init_log_std) * frac) as f32;
-        let (_, var) = self
-            .params
-            .vars
-            .iter()
-            .find(|(name, _)| name == "actor.log_std")
-            .ok_or_else(|| Error::other("no parameter actor.log_std"))?;
-        let capped: Vec<f32> = to_vec(var.as_tensor())?.into_iter().map(|x| x.min(cap)).collect();
+        let capped: Vec<f32> = to_vec(log_std)?.into_iter().map(|x| x.min(cap)).collect();
         self.params.fill("actor.log_std", capped)
     }
 
