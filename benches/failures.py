@@ -2,15 +2,16 @@
 
     python benches/failures.py RUN_DIR [RUN_DIR ...]
 
-Reads each RUN_DIR's `eval.json` (`wmrun eval RUN --episodes 100 --json RUN/eval.json`) and the
-run's `config.toml` (for `env.frame_skip` and `env.max_steps`; 4 and 250 if absent) and sorts its episodes into three kinds:
+Reads each RUN_DIR's `eval.json` (`wmrun eval RUN --episodes 100 --json RUN/eval.json`) and
+its `config.toml` (`env.frame_skip` and `env.max_steps`; 4 and 250 if absent), and sorts the
+episodes into three kinds:
 
 - **lap**: the episode ended before its last decision, so the lap rule fired (at least 95% of
   the tiles visited and the car back on the start tile). Its frames are the lap time.
 - **lost**: the episode ran to its end and returned under 600 (the car left the road and did
   not come back, or stood still; docs/RESULTS.md, "What the lost tracks are").
 - **short**: the episode ran to its end and returned 600 or more without the lap rule firing.
-  A tile is worth 1000/N of N and every frame costs 0.1, so the fraction of tiles visited is
+  Each of a track's N tiles is worth 1000/N and every frame costs 0.1, so the fraction visited is
   `(return + 0.1 x frames) / 1000` exactly; under 0.95 it means tiles were skipped (the car
   cut a bend or ran off and rejoined the road further on), not only that the lap took longer
   than the episode.
