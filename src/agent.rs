@@ -31,7 +31,8 @@ pub fn make_envs(registry: &Registry, config: &mut RunConfig, num_envs: usize) -
 
 /// Builds `num_envs` training envs: [`make_envs`], each behind a
 /// [`crate::stall::StallLimit`] when `run.stall_steps > 0` (terminating the stalled episode
-/// when `run.stall_terminates`).
+/// when `run.stall_terminates`), and behind a [`crate::stall::SkipLimit`] when
+/// `run.skip_tiles > 0`.
 pub fn training_envs(
     registry: &Registry,
     config: &mut RunConfig,
@@ -39,13 +40,22 @@ pub fn training_envs(
 ) -> Result<Vec<Box<dyn wm_core::Env>>> {
     let envs = make_envs(registry, config, num_envs)?;
     let (limit, terminate) = (config.run.stall_steps, config.run.stall_terminates);
-    Ok(if limit == 0 {
-        envs
-    } else {
-        envs.into_iter()
-            .map(|e| Box::new(crate::stall::StallLimit::new(e, limit).terminating(terminate)) as Box<dyn wm_core::Env>)
-            .collect()
-    })
+    let skips = config.run.skip_tiles;
+    Ok(envs
+        .into_iter()
+        .map(|e| {
+            let e = if limit == 0 {
+                e
+            } else {
+                Box::new(crate::stall::StallLimit::new(e, limit).terminating(terminate)) as Box<dyn wm_core::Env>
+            };
+            if skips == 0 {
+                e
+            } else {
+                Box::new(crate::stall::SkipLimit::new(e, skips)) as Box<dyn wm_core::Env>
+            }
+        })
+        .collect())
 }
 
 /// How many times a run of `config` calls `Policy::learn`: one update per iteration of

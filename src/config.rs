@@ -68,6 +68,12 @@ pub struct RunSection {
     /// the learner does not bootstrap it, so a stall costs the agent every reward it would
     /// have earned after it. Default false.
     pub stall_terminates: bool,
+    /// End a training episode as *terminated* once the car has left this many tiles behind it
+    /// unvisited (the env's `tiles_skipped` step info; carracing reports it: a cut across a
+    /// hairpin leaves 4-11); 0 = never. Nothing is bootstrapped, so a cut costs the agent
+    /// everything it would have earned after. Evaluation always runs the unmodified env.
+    /// Default 0.
+    pub skip_tiles: u64,
     /// Write TensorBoard event files into `<run>/tensorboard`. Default true.
     pub tensorboard: bool,
     /// Rollout workers in other processes or on other machines (`[run.workers]`).
@@ -298,6 +304,7 @@ impl Default for RunSection {
             preset: "driving".into(),
             stall_steps: 0,
             stall_terminates: false,
+            skip_tiles: 0,
             tensorboard: true,
             workers: WorkersSection::default(),
         }

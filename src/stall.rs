@@ -1,5 +1,7 @@
-//! The early end of hopeless *training* episodes (`run.stall_steps`): an env wrapper that
-//! truncates an episode after `limit` env steps in a row without a positive reward. On
+//! The early end of hopeless *training* episodes: [`StallLimit`] (`run.stall_steps`)
+//! truncates an episode after `limit` env steps in a row without a positive reward, and
+//! [`SkipLimit`] (`run.skip_tiles`) terminates one whose car has left `limit` tiles of the
+//! track behind it unvisited. On
 //! carracing a positive reward is a new tile, so a car that has left the road, spun or
 //! stopped stops filling the rollout with hundreds of steps on the grass.
 //!
@@ -11,7 +13,7 @@
 //! the step that cut an episode, and it draws nothing random: the same actions give the same
 //! cuts, so resume (which replays the current episode's actions) stays exact.
 
-use wm_core::{Env, EnvSpec, Info, Result, TensorView, TensorViewMut, Transition};
+use wm_core::{Env, EnvSpec, Error, Info, Result, TensorView, TensorViewMut, Transition};
 
 /// Truncates an episode after `limit` steps in a row without a positive reward.
 pub struct StallLimit<E: Env = Box<dyn Env>> {
@@ -63,6 +65,70 @@ impl<E: Env> Env for StallLimit<E> {
                 t.truncated = true;
             }
             t.info.insert("stalled".into(), true.into());
+        }
+        Ok(t)
+    }
+
+    fn render(&mut self, frame: TensorViewMut<'_>) -> Result<()> {
+        self.inner.render(frame)
+    }
+
+    fn close(&mut self) -> Result<()> {
+        self.inner.close()
+    }
+}
+
+/// Ends a training episode, as *terminated*, once the car has left `limit` tiles behind it
+/// unvisited (`run.skip_tiles`).
+///
+/// The count comes from the env's step info, `"tiles_skipped"` (carracing reports it: the
+/// tiles between the start and the furthest one reached that were never touched); an env
+/// that does not report it is an error at its first step. A car that cuts across a hairpin
+/// leaves the bend's tiles behind, and the lap rule (95% of the tiles) then often never
+/// fires: without this limit training sees only the tiles' small reward, with it the cut
+/// costs everything the agent would have earned after. The step that ends an episode gets
+/// `"skipped": true` in its info. Like [`StallLimit`], it draws nothing random and keeps no
+/// state of its own, so resume stays exact.
+pub struct SkipLimit<E: Env = Box<dyn Env>> {
+    inner: E,
+    limit: u64,
+}
+
+impl<E: Env> SkipLimit<E> {
+    /// Wraps `inner`; `limit` must be at least 1.
+    pub fn new(inner: E, limit: u64) -> Self {
+        SkipLimit {
+            inner,
+            limit: limit.max(1),
+        }
+    }
+}
+
+impl<E: Env> Env for SkipLimit<E> {
+    fn spec(&self) -> EnvSpec {
+        self.inner.spec()
+    }
+
+    fn reset(&mut self, seed: Option<u64>, options: &Info, obs: TensorViewMut<'_>) -> Result<Info> {
+        self.inner.reset(seed, options, obs)
+    }
+
+    fn step(&mut self, action: TensorView<'_>, obs: TensorViewMut<'_>) -> Result<Transition> {
+        let mut t = self.inner.step(action, obs)?;
+        let skipped = t.info.get("tiles_skipped").and_then(|v| v.as_u64()).ok_or_else(|| {
+            Error::config(
+                "run.skip_tiles",
+                format!(
+                    "env `{}` does not report `tiles_skipped` in its step info, so training \
+                     episodes cannot end on skipped tiles: use an env that does (carracing) or \
+                     set run.skip_tiles = 0",
+                    self.inner.spec().id
+                ),
+            )
+        })?;
+        if !t.done() && skipped >= self.limit {
+            t.terminated = true;
+            t.info.insert("skipped".into(), true.into());
         }
         Ok(t)
     }
@@ -181,5 +247,80 @@ mod tests {
             assert!(!env.step_owned(&a).unwrap().1.truncated);
         }
         assert!(env.step_owned(&a).unwrap().1.truncated);
+    }
+
+    /// Reports `skipped[k]` as its `tiles_skipped` at step `k`.
+    struct Skips {
+        skipped: Vec<u64>,
+        k: usize,
+    }
+
+    impl Env for Skips {
+        fn spec(&self) -> EnvSpec {
+            Script { rewards: vec![], k: 0 }.spec()
+        }
+        fn reset(&mut self, _: Option<u64>, _: &Info, mut obs: TensorViewMut<'_>) -> Result<Info> {
+            self.k = 0;
+            obs.write_f32(&[0.0])?;
+            Ok(Info::new())
+        }
+        fn step(&mut self, _: TensorView<'_>, mut obs: TensorViewMut<'_>) -> Result<Transition> {
+            let mut info = Info::new();
+            info.insert("tiles_skipped".into(), self.skipped[self.k].into());
+            self.k += 1;
+            obs.write_f32(&[0.0])?;
+            Ok(Transition {
+                reward: -0.4,
+                info,
+                ..Default::default()
+            })
+        }
+    }
+
+    #[test]
+    fn skipped_tiles_terminate_once_they_reach_the_limit() {
+        let run_skips = |skipped: &[u64], limit: u64| {
+            let mut env = SkipLimit::new(
+                Skips {
+                    skipped: skipped.to_vec(),
+                    k: 0,
+                },
+                limit,
+            );
+            env.reset_owned(Some(0)).unwrap();
+            let a = Tensor::from_i64(&[], vec![0]).unwrap();
+            for k in 0..skipped.len() {
+                let (_, t) = env.step_owned(&a).unwrap();
+                if t.done() {
+                    assert!(t.terminated && !t.truncated, "a skip is terminal");
+                    assert_eq!(t.info.get("skipped"), Some(&true.into()));
+                    return Some(k + 1);
+                }
+                assert_eq!(t.info.get("skipped"), None);
+            }
+            None
+        };
+        // Tiles skipped and picked up again, under the limit, are not cut; the limit is.
+        assert_eq!(run_skips(&[0, 1, 2, 0, 0, 3, 4, 4], 4), Some(7));
+        assert_eq!(run_skips(&[0, 1, 2, 0, 0, 3, 0, 0], 4), None);
+        assert_eq!(run_skips(&[2, 3], 1), Some(1));
+    }
+
+    #[test]
+    fn skips_need_an_env_that_reports_them() {
+        let mut env = SkipLimit::new(
+            Script {
+                rewards: vec![1.0; 3],
+                k: 0,
+            },
+            5,
+        );
+        env.reset_owned(Some(0)).unwrap();
+        let a = Tensor::from_i64(&[], vec![0]).unwrap();
+        let err = env.step_owned(&a).unwrap_err().to_string();
+        assert!(
+            err.contains("run.skip_tiles") && err.contains("tiles_skipped") && err.contains("script"),
+            "{err}"
+        );
     }
 }

@@ -357,3 +357,33 @@ fn ppo_latent_on_frames_needs_a_world_model() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--world-model vae-mdnrnn"), "{err}");
 }
+
+/// `run.skip_tiles` on an env that does not report skipped tiles is a clear error naming
+/// the key, the missing info and what to do, not a crash.
+#[test]
+fn skip_tiles_needs_an_env_that_reports_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = args(
+        &[
+            "--env",
+            "reach",
+            "--policy",
+            "random",
+            "--set",
+            "run.total_steps=200",
+            "--set",
+            "run.skip_tiles=4",
+            "--set",
+            "run.progress=false",
+        ],
+        dir.path(),
+        "x",
+    );
+    let out = wmrun().args(&a).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("run.skip_tiles") && err.contains("tiles_skipped") && err.contains("run.skip_tiles = 0"),
+        "{err}"
+    );
+}

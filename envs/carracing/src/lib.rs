@@ -22,9 +22,11 @@
 //!   touches it; leaving the playfield (`|x|` or `|y|` > 333.3) makes the step's reward -100
 //!   and terminates.
 //! - **Episode end**: terminated when the lap is complete (below), or off the playfield;
-//!   truncated after `max_steps` steps (default 1000). A step's info has `"clipped_actions"`
-//!   and `"tiles_visited"`, and `"lap_finished"` when the episode terminates (true for a lap,
-//!   false off the field); reset's info has `"track_tiles"` (N).
+//!   truncated after `max_steps` steps (default 1000). A step's info has `"clipped_actions"`,
+//!   `"tiles_visited"`, `"tiles_skipped"` (the tiles between the start and the furthest one
+//!   reached in lap order that were not visited: [`CarRacing::tiles_skipped`]) and
+//!   `"lap_finished"` when the episode terminates (true for a lap, false off the field);
+//!   reset's info has `"track_tiles"` (N).
 //! - **Reset options**: `"randomize": false` keeps the colours under `domain_randomize`
 //!   (as Gymnasium); `"track": [[alpha, beta, x, y], ...]` drives on that closed centre line
 //!   (Gymnasium's `env.unwrapped.track`) instead of a generated one.
@@ -270,6 +272,8 @@ pub struct CarRacing {
     visited: Vec<bool>,
     touched: Vec<bool>,
     visited_count: usize,
+    /// The furthest tile the car has reached in lap order (0 at the start).
+    progress: usize,
     contacts: [[u32; MAX_CONTACTS]; 4],
     ncontacts: [usize; 4],
     time: f32,
@@ -312,6 +316,7 @@ impl CarRacing {
             visited: vec![false; n],
             touched: vec![false; n],
             visited_count: 0,
+            progress: 0,
             contacts: [[0; MAX_CONTACTS]; 4],
             ncontacts: [0; 4],
             time: DT,
@@ -344,6 +349,14 @@ impl CarRacing {
     /// Tiles visited so far this episode.
     pub fn tiles_visited(&self) -> usize {
         self.visited_count
+    }
+
+    /// Tiles behind the car's progress that it has not visited: those between the start and
+    /// the furthest tile it has reached in lap order. A car that cuts across a hairpin, or
+    /// leaves the road and rejoins it further on, leaves them behind; 0 while it visits every
+    /// tile in turn.
+    pub fn tiles_skipped(&self) -> usize {
+        self.visited[1..self.progress.max(1)].iter().filter(|&&v| !v).count()
     }
 
     /// Reward collected so far this episode (what the indicator strip shows).
@@ -416,6 +429,13 @@ impl CarRacing {
                     self.visited[i] = true;
                     self.visited_count += 1;
                     reward += per_tile;
+                    // Forward (at most half a lap ahead) moves the progress on; a tile behind
+                    // the start reached by driving the wrong way does not.
+                    let n = self.track.len();
+                    let ahead = (i + n - self.progress) % n;
+                    if ahead > 0 && ahead <= n / 2 && i != 0 {
+                        self.progress = i;
+                    }
                 }
             }
             self.contacts[k] = now;
@@ -473,6 +493,7 @@ impl CarRacing {
         self.touched.clear();
         self.touched.resize(n, false);
         self.visited_count = 0;
+        self.progress = 0;
         self.ncontacts = [0; 4];
         self.update_contacts(false);
         // Gymnasium's reset advances the clock by one (motionless) physics step.
@@ -742,6 +763,7 @@ impl Env for CarRacing {
         let mut info = Info::new();
         info.insert("clipped_actions".into(), Json::from(clipped));
         info.insert("tiles_visited".into(), Json::from(self.visited_count));
+        info.insert("tiles_skipped".into(), Json::from(self.tiles_skipped()));
         if terminated {
             info.insert("lap_finished".into(), Json::from(!off_field));
         }

@@ -124,6 +124,34 @@ fn leaving_the_playfield_costs_100_and_terminates() {
 }
 
 #[test]
+fn tiles_left_behind_are_counted_as_skipped() {
+    let mut env = env_with(serde_json::json!({"max_steps": 5000}));
+    env.reset_owned(Some(11)).unwrap();
+    let n = env.track.len();
+    for i in 1..=20 {
+        let t = visit(&mut env, i);
+        assert_eq!(t.info["tiles_skipped"], 0, "tile {i} in turn");
+    }
+    // Jump from point 20 to point 30: tiles 21-29 lie between and were never touched (the
+    // car at rest on point 30 touches tiles 30 and 31 only).
+    let t = visit(&mut env, 30);
+    let skipped = t.info["tiles_skipped"].as_u64().unwrap() as usize;
+    assert_eq!(skipped, env.tiles_skipped());
+    assert!((8..=10).contains(&skipped), "{skipped}");
+    // Going back for them brings the count down again.
+    for i in 21..=29 {
+        visit(&mut env, i);
+    }
+    assert_eq!(env.tiles_skipped(), 0);
+    // Driving the wrong way from the start skips nothing: tiles behind the start do not move
+    // the progress on.
+    env.reset_owned(Some(11)).unwrap();
+    for i in (n - 10..n).rev() {
+        assert_eq!(visit(&mut env, i).info["tiles_skipped"], 0);
+    }
+}
+
+#[test]
 fn truncates_at_max_steps() {
     let mut env = env_with(serde_json::json!({"max_steps": 5, "frame_skip": 3}));
     env.reset_owned(Some(0)).unwrap();
