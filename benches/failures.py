@@ -17,7 +17,11 @@ episodes into three kinds:
   than the episode.
 
 Prints one row per run (mean, laps and their median frames, lost, short and the mean visited
-fraction of the short ones) and the share of each kind over all runs given.
+fraction of the short ones) and the share of each kind over all runs given. When the report
+has `tiles_skipped` (each track's tiles left behind unvisited at its end, which `wmrun eval`
+writes for carracing since the nineteenth session), a last column gives the share of the
+laps and of the short tracks that left 4 or more (a cut across a hairpin leaves 4-11) and
+their mean count.
 """
 
 import json
@@ -40,15 +44,31 @@ def kinds(run):
     report = json.loads((run / "eval.json").read_text())
     skip, max_steps = env_steps(run)
     laps, lost, short = [], [], []
-    for ret, length in zip(report["returns"], report["lengths"]):
+    skipped = report.get("tiles_skipped") or [None] * len(report["returns"])
+    cuts = {"lap": [], "short": []}
+    for ret, length, sk in zip(report["returns"], report["lengths"], skipped):
         frames = length * skip
         if length < max_steps:
             laps.append(frames)
+            cuts["lap"].append(sk)
         elif ret < 600:
             lost.append(ret)
         else:
             short.append((ret + 0.1 * frames) / 1000)
-    return report, laps, lost, short
+            cuts["short"].append(sk)
+    return report, laps, lost, short, cuts
+
+
+def cut_column(report, cuts):
+    """Laps and short tracks that left 4+ tiles behind, and their mean count; '-' without data."""
+    if not report.get("tiles_skipped"):
+        return "-"
+    parts = []
+    for kind, label in (("lap", "laps"), ("short", "short")):
+        counts = cuts[kind]
+        if counts:
+            parts.append(f"{label} {sum(c >= 4 for c in counts)}/{len(counts)}, mean {statistics.mean(counts):.1f}")
+    return "; ".join(parts) or "-"
 
 
 def main(argv):
@@ -56,18 +76,24 @@ def main(argv):
         print(__doc__)
         return 2
     totals = [0, 0, 0]
-    print("| run | mean | laps (median frames) | lost (< 600) | short of a lap (mean tiles visited) |")
-    print("| --- | --- | --- | --- | --- |")
+    print(
+        "| run | mean | laps (median frames) | lost (< 600) | short of a lap (mean tiles visited) "
+        "| tiles skipped (4+ / tracks, mean) |"
+    )
+    print("| --- | --- | --- | --- | --- | --- |")
     for arg in argv:
         run = pathlib.Path(arg)
         if not (run / "eval.json").exists():
             print(f"{run}: no eval.json (run `wmrun eval {run} --episodes 100 --json {run}/eval.json`)", file=sys.stderr)
             continue
-        report, laps, lost, short = kinds(run)
+        report, laps, lost, short, cuts = kinds(run)
         totals = [totals[0] + len(laps), totals[1] + len(lost), totals[2] + len(short)]
         lap_frames = f"{statistics.median(laps):.0f}" if laps else "-"
         visited = f"{statistics.mean(short):.3f}" if short else "-"
-        print(f"| {run.name} | {report['mean']:.1f} | {len(laps)} ({lap_frames}) | {len(lost)} | {len(short)} ({visited}) |")
+        print(
+            f"| {run.name} | {report['mean']:.1f} | {len(laps)} ({lap_frames}) | {len(lost)} "
+            f"| {len(short)} ({visited}) | {cut_column(report, cuts)} |"
+        )
     n = sum(totals)
     if n:
         print(f"\nall {n} tracks: laps {totals[0] / n:.1%}, lost {totals[1] / n:.1%}, short of a lap {totals[2] / n:.1%}")

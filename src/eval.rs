@@ -91,10 +91,27 @@ pub struct EvalReport {
     pub returns: Vec<f64>,
     /// Length of each episode in env steps.
     pub lengths: Vec<u64>,
+    /// Each episode's `tiles_skipped` at its last step (carracing: the tiles between the start
+    /// and the furthest one reached that no wheel touched, as a cut across a hairpin leaves
+    /// them); absent when the env does not report it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tiles_skipped: Option<Vec<u64>>,
     /// The env's declared `reward_threshold` (carracing: 900), if any.
     pub threshold: Option<f64>,
     /// Training episode seeds checked against the range (0 when the checkpoint has none).
     pub training_seeds_checked: usize,
+}
+
+/// What the episodes of an evaluation did, each list in seed order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Played {
+    /// Return of each episode.
+    pub returns: Vec<f64>,
+    /// Length of each episode in env steps.
+    pub lengths: Vec<u64>,
+    /// Each episode's `tiles_skipped` step info at its end, when the env reports it for every
+    /// episode ([`EvalReport::tiles_skipped`]).
+    pub tiles_skipped: Option<Vec<u64>>,
 }
 
 /// Summary statistics of a list of episode returns.
@@ -325,7 +342,7 @@ pub fn eval_checkpoint(registry: &Registry, run_dir: &Path, ckpt: &Path, opts: &
         ));
     }
     let (envs_config, _, mut spec, mut agent) = agent_of(registry, config, ckpt)?;
-    let (returns, lengths) = match &opts.env {
+    let played = match &opts.env {
         None => play(registry, &envs_config, &mut agent, opts)?,
         Some(name) => {
             if !name.strip_prefix("gym:").is_some_and(|id| id.starts_with("CarRacing")) {
@@ -349,22 +366,18 @@ pub fn eval_checkpoint(registry: &Registry, run_dir: &Path, ckpt: &Path, opts: &
         env: spec.id.clone(),
         seed: opts.seed,
         deterministic: !opts.stochastic,
-        returns,
-        lengths,
+        returns: played.returns,
+        lengths: played.lengths,
+        tiles_skipped: played.tiles_skipped,
         threshold,
         training_seeds_checked: training.len(),
     })
 }
 
 /// Plays `opts.episodes` seeded episodes of `config`'s env (unwrapped: no training-only
-/// limits) with `agent`, in a vector env; returns each episode's return and length, in seed
-/// order. The agent's models are only read.
-pub fn play(
-    registry: &Registry,
-    config: &RunConfig,
-    agent: &mut Agent,
-    opts: &EvalOptions,
-) -> Result<(Vec<f64>, Vec<u64>)> {
+/// limits) with `agent`, in a vector env; returns each episode's return and length (and
+/// skipped tiles, when the env reports them), in seed order. The agent's models are only read.
+pub fn play(registry: &Registry, config: &RunConfig, agent: &mut Agent, opts: &EvalOptions) -> Result<Played> {
     let mut config = config.clone();
     let envs = make_envs(registry, &mut config, env_count(opts))?;
     play_envs(envs, agent, opts)
@@ -419,7 +432,7 @@ fn env_count(opts: &EvalOptions) -> usize {
 }
 
 /// [`play`] on the given envs (at least one; as many as [`env_count`] says).
-fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> Result<(Vec<f64>, Vec<u64>)> {
+fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> Result<Played> {
     let n = envs.len();
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let threads = match opts.threads {
@@ -454,6 +467,7 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
     };
     let mut returns = vec![f64::NAN; opts.episodes];
     let mut lengths = vec![0u64; opts.episodes];
+    let mut skipped: Vec<Option<u64>> = vec![None; opts.episodes];
     let mut done_count = vec![0usize; n];
     let mut left = opts.episodes;
     let mut frames: Vec<Tensor> = Vec::new();
@@ -493,6 +507,7 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
                 let i = j + k * n;
                 returns[i] = ep.episode_return;
                 lengths[i] = ep.length;
+                skipped[i] = step.infos[j].get("tiles_skipped").and_then(|v| v.as_u64());
                 left -= 1;
                 bar.inc(1);
             }
@@ -510,7 +525,11 @@ fn play_envs(envs: Vec<Box<dyn Env>>, agent: &mut Agent, opts: &EvalOptions) -> 
         let fps = spec.metadata.get("render_fps").and_then(|f| f.as_f64()).unwrap_or(20.0);
         crate::pictures::write_gif(path, &frames, (100.0 / fps).round().clamp(2.0, 100.0) as u16)?;
     }
-    Ok((returns, lengths))
+    Ok(Played {
+        returns,
+        lengths,
+        tiles_skipped: skipped.into_iter().collect(),
+    })
 }
 
 #[cfg(test)]
@@ -550,9 +569,9 @@ mod tests {
         let one = run(&mut agent, 1, 1, 500);
         let three = run(&mut agent, 3, 2, 500);
         assert_eq!(one, three);
-        assert_eq!(one.0.len(), 7);
+        assert_eq!(one.returns.len(), 7);
         let other = run(&mut agent, 3, 2, 900);
-        assert_ne!(one.0, other.0);
+        assert_ne!(one.returns, other.returns);
     }
 
     /// An env's action does not depend on how many envs the agent acts for (a VAE over
@@ -598,10 +617,48 @@ mod tests {
                 progress: false,
                 ..Default::default()
             };
-            let (r, _) = play(&registry, &envs_cfg, &mut agent, &opts).unwrap();
+            let r = play(&registry, &envs_cfg, &mut agent, &opts).unwrap().returns;
             r.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
         };
         assert_eq!(run(1), run(4));
+    }
+
+    /// A carracing evaluation reports each episode's skipped tiles, in seed order and the same
+    /// from 1 env as from 3; an env that does not report them (reach) gives none.
+    #[test]
+    fn carracing_episodes_report_their_skipped_tiles() {
+        let registry = Registry::builtin();
+        let o = Overrides {
+            env: Some("carracing".into()),
+            policy: Some("random".into()),
+            sets: vec!["env.observation=\"vector\"".into(), "env.max_steps=60".into()],
+            ..Default::default()
+        };
+        let mut cfg = RunConfig::from_toml_str("", &o).unwrap();
+        let spec = make_envs(&registry, &mut cfg, 1).unwrap()[0].spec();
+        let mut agent = make_agent(&registry, &mut cfg, &spec).unwrap();
+        let mut run = |n: usize| {
+            let opts = EvalOptions {
+                episodes: 3,
+                num_envs: n,
+                threads: 1,
+                progress: false,
+                ..Default::default()
+            };
+            play(&registry, &cfg, &mut agent, &opts).unwrap()
+        };
+        let one = run(1);
+        assert_eq!(one.tiles_skipped.as_ref().map(|s| s.len()), Some(3), "{one:?}");
+        assert_eq!(one, run(3));
+        let mut reach = config(&[]);
+        let spec = make_envs(&registry, &mut reach, 1).unwrap()[0].spec();
+        let mut agent = make_agent(&registry, &mut reach, &spec).unwrap();
+        let opts = EvalOptions {
+            episodes: 2,
+            progress: false,
+            ..Default::default()
+        };
+        assert_eq!(play(&registry, &reach, &mut agent, &opts).unwrap().tiles_skipped, None);
     }
 
     /// A range that holds a training episode's seed is refused, naming the seed.

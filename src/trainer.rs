@@ -453,7 +453,7 @@ impl<'r> Trainer<'r> {
         };
         self.bar
             .set_message(format!("evaluating on {} tracks", self.eval.episodes));
-        let (returns, lengths) = crate::eval::play(self.registry, &self.config, &mut self.agent, &opts)?;
+        let played = crate::eval::play(self.registry, &self.config, &mut self.agent, &opts)?;
         // Every track's return, in the report format of `wmrun eval --json`, so a rule that
         // chooses the agent on fewer tracks can be judged from the run alone.
         let report = crate::eval::EvalReport {
@@ -463,8 +463,9 @@ impl<'r> Trainer<'r> {
             env: self.spec.id.clone(),
             seed: opts.seed,
             deterministic: !opts.stochastic,
-            returns,
-            lengths,
+            returns: played.returns,
+            lengths: played.lengths,
+            tiles_skipped: played.tiles_skipped,
             threshold: self.spec.metadata.get("reward_threshold").and_then(|t| t.as_f64()),
             training_seeds_checked: 0,
         };
