@@ -537,9 +537,13 @@ mod tests {
     use super::*;
 
     fn config(sets: &[&str]) -> RunConfig {
+        config_of("reach", "ppo-latent", sets)
+    }
+
+    fn config_of(env: &str, policy: &str, sets: &[&str]) -> RunConfig {
         let o = Overrides {
-            env: Some("reach".into()),
-            policy: Some("ppo-latent".into()),
+            env: Some(env.into()),
+            policy: Some(policy.into()),
             sets: sets.iter().map(|s| s.to_string()).collect(),
             ..Default::default()
         };
@@ -628,16 +632,9 @@ mod tests {
     #[test]
     fn carracing_episodes_report_their_skipped_tiles() {
         let registry = Registry::builtin();
-        let o = Overrides {
-            env: Some("carracing".into()),
-            policy: Some("random".into()),
-            sets: vec!["env.observation=\"vector\"".into(), "env.max_steps=60".into()],
-            ..Default::default()
-        };
-        let mut cfg = RunConfig::from_toml_str("", &o).unwrap();
-        let spec = make_envs(&registry, &mut cfg, 1).unwrap()[0].spec();
-        let mut agent = make_agent(&registry, &mut cfg, &spec).unwrap();
-        let mut run = |n: usize| {
+        let play_on = |mut cfg: RunConfig, n: usize| {
+            let spec = make_envs(&registry, &mut cfg, 1).unwrap()[0].spec();
+            let mut agent = make_agent(&registry, &mut cfg, &spec).unwrap();
             let opts = EvalOptions {
                 episodes: 3,
                 num_envs: n,
@@ -647,18 +644,15 @@ mod tests {
             };
             play(&registry, &cfg, &mut agent, &opts).unwrap()
         };
-        let one = run(1);
+        let car = config_of(
+            "carracing",
+            "random",
+            &["env.observation=\"vector\"", "env.max_steps=60"],
+        );
+        let one = play_on(car.clone(), 1);
         assert_eq!(one.tiles_skipped.as_ref().map(|s| s.len()), Some(3), "{one:?}");
-        assert_eq!(one, run(3));
-        let mut reach = config(&[]);
-        let spec = make_envs(&registry, &mut reach, 1).unwrap()[0].spec();
-        let mut agent = make_agent(&registry, &mut reach, &spec).unwrap();
-        let opts = EvalOptions {
-            episodes: 2,
-            progress: false,
-            ..Default::default()
-        };
-        assert_eq!(play(&registry, &reach, &mut agent, &opts).unwrap().tiles_skipped, None);
+        assert_eq!(one, play_on(car, 3));
+        assert_eq!(play_on(config(&[]), 1).tiles_skipped, None);
     }
 
     /// A range that holds a training episode's seed is refused, naming the seed.

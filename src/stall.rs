@@ -147,10 +147,30 @@ mod tests {
     use super::*;
     use wm_core::{DType, EnvExt, Space, Tensor};
 
-    /// Pays `rewards[k]` at step `k`, never ends by itself.
+    /// Pays `rewards[k]` at step `k` and, with `skipped`, reports `skipped[k]` as its
+    /// `tiles_skipped`; never ends by itself.
     struct Script {
         rewards: Vec<f64>,
+        skipped: Option<Vec<u64>>,
         k: usize,
+    }
+
+    impl Script {
+        fn paying(rewards: &[f64]) -> Self {
+            Script {
+                rewards: rewards.to_vec(),
+                skipped: None,
+                k: 0,
+            }
+        }
+
+        fn skipping(skipped: &[u64]) -> Self {
+            Script {
+                rewards: vec![-0.4; skipped.len()],
+                skipped: Some(skipped.to_vec()),
+                k: 0,
+            }
+        }
     }
 
     impl Env for Script {
@@ -171,11 +191,16 @@ mod tests {
             Ok(Info::new())
         }
         fn step(&mut self, _: TensorView<'_>, mut obs: TensorViewMut<'_>) -> Result<Transition> {
+            let mut info = Info::new();
+            if let Some(skipped) = &self.skipped {
+                info.insert("tiles_skipped".into(), skipped[self.k].into());
+            }
             let reward = self.rewards[self.k];
             self.k += 1;
             obs.write_f32(&[0.0])?;
             Ok(Transition {
                 reward,
+                info,
                 ..Default::default()
             })
         }
@@ -184,14 +209,7 @@ mod tests {
     /// The step (1-based) at which the wrapper ends the episode, checking that it ends it the
     /// way `terminate` says.
     fn run_as(rewards: &[f64], limit: u64, terminate: bool) -> Option<usize> {
-        let mut env = StallLimit::new(
-            Script {
-                rewards: rewards.to_vec(),
-                k: 0,
-            },
-            limit,
-        )
-        .terminating(terminate);
+        let mut env = StallLimit::new(Script::paying(rewards), limit).terminating(terminate);
         env.reset_owned(Some(0)).unwrap();
         let a = Tensor::from_i64(&[], vec![0]).unwrap();
         for k in 0..rewards.len() {
@@ -230,13 +248,7 @@ mod tests {
 
     #[test]
     fn reset_starts_the_count_again() {
-        let mut env = StallLimit::new(
-            Script {
-                rewards: vec![-1.0; 10],
-                k: 0,
-            },
-            4,
-        );
+        let mut env = StallLimit::new(Script::paying(&[-1.0; 10]), 4);
         let a = Tensor::from_i64(&[], vec![0]).unwrap();
         env.reset_owned(Some(0)).unwrap();
         for _ in 0..3 {
@@ -249,44 +261,10 @@ mod tests {
         assert!(env.step_owned(&a).unwrap().1.truncated);
     }
 
-    /// Reports `skipped[k]` as its `tiles_skipped` at step `k`.
-    struct Skips {
-        skipped: Vec<u64>,
-        k: usize,
-    }
-
-    impl Env for Skips {
-        fn spec(&self) -> EnvSpec {
-            Script { rewards: vec![], k: 0 }.spec()
-        }
-        fn reset(&mut self, _: Option<u64>, _: &Info, mut obs: TensorViewMut<'_>) -> Result<Info> {
-            self.k = 0;
-            obs.write_f32(&[0.0])?;
-            Ok(Info::new())
-        }
-        fn step(&mut self, _: TensorView<'_>, mut obs: TensorViewMut<'_>) -> Result<Transition> {
-            let mut info = Info::new();
-            info.insert("tiles_skipped".into(), self.skipped[self.k].into());
-            self.k += 1;
-            obs.write_f32(&[0.0])?;
-            Ok(Transition {
-                reward: -0.4,
-                info,
-                ..Default::default()
-            })
-        }
-    }
-
     #[test]
     fn skipped_tiles_terminate_once_they_reach_the_limit() {
         let run_skips = |skipped: &[u64], limit: u64| {
-            let mut env = SkipLimit::new(
-                Skips {
-                    skipped: skipped.to_vec(),
-                    k: 0,
-                },
-                limit,
-            );
+            let mut env = SkipLimit::new(Script::skipping(skipped), limit);
             env.reset_owned(Some(0)).unwrap();
             let a = Tensor::from_i64(&[], vec![0]).unwrap();
             for k in 0..skipped.len() {
@@ -308,13 +286,7 @@ mod tests {
 
     #[test]
     fn skips_need_an_env_that_reports_them() {
-        let mut env = SkipLimit::new(
-            Script {
-                rewards: vec![1.0; 3],
-                k: 0,
-            },
-            5,
-        );
+        let mut env = SkipLimit::new(Script::paying(&[1.0; 3]), 5);
         env.reset_owned(Some(0)).unwrap();
         let a = Tensor::from_i64(&[], vec![0]).unwrap();
         let err = env.step_owned(&a).unwrap_err().to_string();

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{run_ok, wmrun};
+use common::{run_err, run_ok, wmrun};
 use std::path::Path;
 use std::process::Stdio;
 use std::time::{Duration, Instant};
@@ -326,12 +326,7 @@ fn resume_after_sigkill_gives_the_same_curve() {
     let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
     let tj = run.join("checkpoints").join(latest.trim()).join("trainer.json");
     std::fs::write(&tj, b"{ not json").unwrap();
-    let out = wmrun()
-        .args(["train", "--resume", run.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = run_err(&["train", "--resume", run.to_str().unwrap()]);
     assert!(err.contains("trainer.json") && err.contains("corrupt"), "{err}");
     assert_eq!(metrics(&run).len(), 43, "nothing already written is lost");
 }
@@ -352,9 +347,7 @@ fn ppo_latent_on_frames_needs_a_world_model() {
         dir.path(),
         "x",
     );
-    let out = wmrun().args(&a).output().unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = run_err(&a);
     assert!(err.contains("--world-model vae-mdnrnn"), "{err}");
 }
 
@@ -379,9 +372,7 @@ fn skip_tiles_needs_an_env_that_reports_them() {
         dir.path(),
         "x",
     );
-    let out = wmrun().args(&a).output().unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = run_err(&a);
     assert!(
         err.contains("run.skip_tiles") && err.contains("tiles_skipped") && err.contains("run.skip_tiles = 0"),
         "{err}"

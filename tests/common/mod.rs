@@ -81,6 +81,18 @@ pub fn run_ok<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// Runs `wmrun` with `args`, asserting that it fails (the output is shown if it does not);
+/// returns stderr, where the error is.
+pub fn run_err<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String {
+    let out = wmrun().args(args).output().unwrap();
+    assert!(
+        !out.status.success(),
+        "wmrun {args:?} succeeded but should have failed:\n{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 /// The `eval.json` that `wmrun eval` wrote into a run directory.
 pub fn eval_report(run: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(run.join("eval.json")).expect("wmrun eval writes eval.json");
